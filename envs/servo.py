@@ -1,0 +1,161 @@
+"""The Dynamixel AX-12A position servo as a torque law, over numpy or jax.numpy.
+
+MuJoCo's built-in ``position`` actuator is a PD law with a fixed force limit; the AX-12A is not:
+its available torque falls with speed, because the servo is a DC motor behind a 254:1 gearbox and
+the motor's back-EMF eats into the supply voltage. The environment therefore computes the joint
+torque with :func:`servo_torque` before every physics step and writes it to the model's ``motor``
+actuators (see :mod:`envs.hantr_model`).
+
+The model, per joint (all quantities at the output shaft, SI units):
+
+1. Regulating error ``e = goal - q`` [rad].
+2. Compliance (the AX-12A's internal P controller, Protocol 1.0 registers 26 to 29): no drive
+   inside the compliance margin ``m``; beyond it the PWM duty rises linearly and reaches full
+   duty ``compliance_slope`` ticks past the margin::
+
+       e_m  = sign(e) * max(|e| - m, 0)
+       duty = clip(e_m / s + sign(e_m) * punch, -torque_limit, torque_limit)
+
+   with ``m`` and ``s`` the margin and slope converted from ticks to radians. This is the usual
+   reading of the datasheet's compliance diagram (torque ramps over the slope region towards the
+   goal); the firmware's exact curve is not published. ``punch`` is the minimum duty the servo
+   applies as soon as the error leaves the margin (register 48 as a fraction of 1023).
+3. DC motor with back-EMF, scaled to the output shaft: at supply voltage ``V``::
+
+       tau = stall_torque * (V / nominal_voltage) * duty - (stall_torque / no_load_speed) * qd
+       tau = clip(tau, -stall_torque * V / nominal_voltage, +stall_torque * V / nominal_voltage)
+
+   At full duty the torque falls linearly with speed from the stall torque at ``qd = 0`` to zero
+   at the no-load speed (``spec.AX12_NO_LOAD_SPEED`` at 12 V), the datasheet's speed-torque line.
+   The speed term is the motor's electrical damping ``k_t k_e / R`` seen through the gearbox; it
+   does not depend on ``V``, so the no-load speed scales with the voltage as a DC motor's does.
+   The final clip is the motor's stall current: back-driving the servo against its duty cannot
+   draw more than stall torque from it. The damping also acts inside the compliance margin (the
+   H-bridge brakes, it does not let the motor coast); mechanical gearbox friction is not part of
+   this law but of the MuJoCo joint (``frictionloss``, ``damping``, see :mod:`envs.hantr_model`).
+
+Shapes: ``goal``, ``q`` and ``qd`` broadcast against each other (e.g. (24,) or (batch, 24)), and
+every field of :class:`ServoParams` may be a float or an array broadcastable to them (per-joint
+domain randomisation). The function is pure and jit/vmap/grad-able with ``xp=jax.numpy``; pass the
+parameters as a closed-over constant (or build a :class:`ServoParams` of traced arrays inside the
+jitted function).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hantr_rl import spec
+
+__all__ = ["DEFAULT_SERVO", "ServoParams", "servo_torque"]
+
+ArrayLike = Any  # a float, numpy array or jax array; kept loose so both namespaces type-check
+
+
+@dataclass(frozen=True)
+class ServoParams:
+    """Parameters of the AX-12A torque law (see the module docstring for the equations).
+
+    Attributes:
+        compliance_margin: dead band around the goal [ticks of ``spec.AX12_RAD_PER_TICK``];
+            the AX-12A's factory CW/CCW Compliance Margin is 1.
+        compliance_slope: error beyond the margin at which the duty saturates [ticks]; the
+            factory CW/CCW Compliance Slope is 32. Sets the stiffness, see :attr:`kp`.
+        punch: minimum duty once the error leaves the margin, a fraction 0..1 of full duty.
+            The factory Punch register is 32 of 1023 (about 0.03); the default 0 keeps the law
+            continuous, which the integrator and policy gradients prefer; set it to model the
+            real servo's small jump in torque at the margin.
+        torque_limit: Torque Limit register as a fraction 0..1 of full duty (1023 = 1.0).
+        voltage: supply voltage [V]. The datasheet rates the servo at 12 V; HAntR's 3S Li-Ion
+            pack gives about 11.1 V nominal, 12.6 V charged.
+        nominal_voltage: voltage at which ``stall_torque`` and ``no_load_speed`` hold [V].
+        stall_torque: stall torque at ``nominal_voltage`` [N m].
+        no_load_speed: no-load speed at ``nominal_voltage`` [rad/s].
+    """
+
+    compliance_margin: ArrayLike = 1.0
+    compliance_slope: ArrayLike = 32.0
+    punch: ArrayLike = 0.0
+    torque_limit: ArrayLike = 1.0
+    voltage: ArrayLike = spec.AX12_VOLTAGE_MAX
+    nominal_voltage: ArrayLike = spec.AX12_VOLTAGE_MAX
+    stall_torque: ArrayLike = spec.AX12_STALL_TORQUE
+    no_load_speed: ArrayLike = spec.AX12_NO_LOAD_SPEED
+
+    def __post_init__(self) -> None:
+        """Check the values that are concrete numbers (arrays and tracers pass unchecked)."""
+        checks = {
+            "compliance_margin": lambda v: v >= 0.0,
+            "compliance_slope": lambda v: v > 0.0,
+            "punch": lambda v: 0.0 <= v <= 1.0,
+            "torque_limit": lambda v: 0.0 <= v <= 1.0,
+            "voltage": lambda v: v > 0.0,
+            "nominal_voltage": lambda v: v > 0.0,
+            "stall_torque": lambda v: v > 0.0,
+            "no_load_speed": lambda v: v > 0.0,
+        }
+        for name, ok in checks.items():
+            value = getattr(self, name)
+            if isinstance(value, (int, float)) and not (math.isfinite(value) and ok(value)):
+                raise ValueError(f"ServoParams.{name} is out of range: {value!r}")
+
+    @property
+    def voltage_scale(self) -> ArrayLike:
+        """``voltage / nominal_voltage``: scales the stall torque and the no-load speed."""
+        return self.voltage / self.nominal_voltage
+
+    @property
+    def kp(self) -> ArrayLike:
+        """Small-signal stiffness beyond the margin, below saturation [N m / rad]."""
+        slope = self.compliance_slope * spec.AX12_RAD_PER_TICK
+        return self.stall_torque * self.voltage_scale * self.torque_limit / slope
+
+    @property
+    def back_emf_damping(self) -> ArrayLike:
+        """Electrical damping at the output, ``stall_torque / no_load_speed`` [N m s / rad]."""
+        return self.stall_torque / self.no_load_speed
+
+
+DEFAULT_SERVO = ServoParams()
+"""The AX-12A at its factory compliance settings and 12 V."""
+
+
+def servo_torque(
+    goal: ArrayLike,
+    q: ArrayLike,
+    qd: ArrayLike,
+    params: ServoParams = DEFAULT_SERVO,
+    *,
+    xp: Any = np,
+) -> ArrayLike:
+    """Output-shaft torque of AX-12A servos holding ``goal``.
+
+    Args:
+        goal: goal joint angles [rad], any shape broadcastable with ``q``.
+        q: present joint angles [rad].
+        qd: present joint velocities [rad/s].
+        params: servo parameters; each field a float or an array broadcastable with ``q``.
+        xp: array namespace, ``numpy`` (default) or ``jax.numpy``.
+
+    Returns:
+        Joint torque [N m], the broadcast shape of the inputs, positive in the direction of
+        positive joint angle (it pushes ``q`` towards ``goal``).
+    """
+    goal, q, qd = xp.asarray(goal), xp.asarray(q), xp.asarray(qd)
+    margin = params.compliance_margin * spec.AX12_RAD_PER_TICK
+    slope = params.compliance_slope * spec.AX12_RAD_PER_TICK
+
+    error = goal - q
+    beyond = xp.maximum(xp.abs(error) - margin, 0.0)
+    direction = xp.sign(error)
+    # Punch applies only where the error has left the margin; there ``direction`` is +-1.
+    punch = xp.where(beyond > 0.0, params.punch, 0.0)
+    duty = xp.clip(direction * (beyond / slope + punch), -params.torque_limit, params.torque_limit)
+
+    stall = params.stall_torque * params.voltage_scale
+    tau = stall * duty - params.back_emf_damping * qd
+    return xp.clip(tau, -stall, stall)
