@@ -1,0 +1,237 @@
+"""The CPU backend: the locomotion task around MuJoCo's thread-pooled batch stepper.
+
+``mujoco.batch.Batch`` steps ``num_envs`` simulations of one model in C on a thread pool; this is
+the fast way to simulate on a CPU (the README's benchmark compares it with MJX). The task logic is
+the same as the MJX backend's: :class:`envs.locomotion.Locomotion`'s pure JAX functions, jitted
+and vmapped over the batch, with the AX-12A torque law evaluated in numpy before every substep.
+
+The simulator is stateful, so this backend is a stateful vectorised environment (the interface
+rsl_rl's ``VecEnv`` and the benchmark use): :meth:`BatchLocomotion.reset` and
+:meth:`BatchLocomotion.step` act on all environments at once and reset finished ones
+automatically. Each environment slot keeps its randomised model for the run; servo and latency
+draws are made anew at every reset. A physics blow-up (non-finite state, or MuJoCo's own error)
+ends that environment's episode, is counted in :attr:`BatchLocomotion.nan_resets`, and never
+reaches the observations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from envs.locomotion import Locomotion, LocomotionConfig
+
+
+@dataclass
+class StepResult:
+    """One vectorised step; arrays have the batch as their leading axis.
+
+    Attributes:
+        obs: observation dict (``state``, ``privileged_state``) after the step; for environments
+            that were reset, the first observation of the new episode.
+        reward: (N,) reward of the step.
+        done: (N,) 1.0 where the episode ended at this step (termination or time-out).
+        truncated: (N,) 1.0 where it ended by the time limit alone.
+        metrics: per-environment metrics of the step, (N,) each.
+        episode: per-environment sums over the episodes that ended at this step
+            (``return``, ``length`` and every metric), meaningful where ``done``.
+    """
+
+    obs: dict[str, np.ndarray]
+    reward: np.ndarray
+    done: np.ndarray
+    truncated: np.ndarray
+    metrics: dict[str, np.ndarray]
+    episode: dict[str, np.ndarray]
+
+
+class BatchLocomotion:
+    """``num_envs`` HAntR locomotion environments on ``mujoco.batch``.
+
+    Args:
+        num_envs: number of environments.
+        config: task configuration; ``None`` for the default.
+        task: an existing task to share (overrides ``config``).
+        nthread: threads of the batch stepper (0: all CPUs).
+        seed: seed of the environments' randomness.
+        **model_options: extra MJCF options, see :class:`envs.hantr_model.ModelOptions`.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        config: LocomotionConfig | None = None,
+        task: Locomotion | None = None,
+        nthread: int = 0,
+        seed: int = 0,
+        **model_options: Any,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.task = task if task is not None else Locomotion(config, **model_options)
+        self.num_envs = num_envs
+        task = self.task
+        m = task.mj_model
+        self.batch = mujoco.batch.Batch(m, num_envs, nthread=nthread)
+        b = self.batch
+        self._qpos, self._qvel, self._ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
+        self._sensordata, self._site_xpos = b.bind("sensordata"), b.bind("site_xpos")
+        idx = task.idx
+        self._qadr, self._dadr, self._act = idx.qpos_adr, idx.dof_adr, idx.actuator_id
+        self._feet = idx.foot_site_id
+        self._reset_fn = jax.jit(jax.vmap(task.reset))
+        self._control_fn = jax.jit(jax.vmap(task.control))
+        self._observe_fn = jax.jit(jax.vmap(task.observe))
+        self._first_fn = jax.jit(jax.vmap(task.first_observation))
+        self._rng = jax.random.PRNGKey(seed)
+        self.nan_resets = 0
+        """Environments reset because their physics blew up, since construction."""
+        self.episode_length = task.config.episode_length
+        self._randomize_models()
+        self.info: dict[str, Any] = {}
+        self.obs: dict[str, np.ndarray] = {}
+        self.steps = np.zeros(num_envs, np.int64)
+        self._episode: dict[str, np.ndarray] = {}
+
+    def _split(self, n: int) -> jax.Array:
+        self._rng, key = jax.random.split(self._rng)
+        return jax.random.split(key, n)
+
+    def _randomize_models(self) -> None:
+        task = self.task
+        if not task.config.randomization.enabled:
+            return
+        nominal = task.model_fields(np)
+        samples = jax.vmap(task.sample_randomization)(self._split(self.num_envs))
+        samples = jax.tree.map(np.asarray, samples)
+        names = list(nominal)
+        live = {k: self.batch.expand(k) for k in names}
+        for i in range(self.num_envs):
+            sample = {k: v[i] for k, v in samples.items()}
+            fields = task.randomize_fields(nominal, sample, np)
+            for k in names:
+                live[k][i] = fields[k]
+        self.batch.set_const()
+
+    # ------------------------------------------------------------------------------------
+    def reset(self, keys: jax.Array | None = None) -> dict[str, np.ndarray]:
+        """Reset every environment; returns the first observations.
+
+        Args:
+            keys: optional (N, 2) PRNG keys, one per environment, e.g. to start exactly as a
+                vmapped :meth:`envs.mjx_env.MjxLocomotion.reset` with the same keys does.
+        """
+        self._reset_ids(np.arange(self.num_envs), keys)
+        return self.obs
+
+    def _reset_ids(self, ids: np.ndarray, keys: jax.Array | None = None) -> None:
+        """Start new episodes in the environments ``ids`` (all state, task info, observation)."""
+        if ids.size == 0:
+            return
+        keys = self._split(self.num_envs) if keys is None else keys
+        info, qpos, qvel = self._reset_fn(keys)
+        info = jax.tree.map(np.asarray, info)
+        self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        self._qpos[ids] = np.asarray(qpos)[ids]
+        self._qvel[ids] = np.asarray(qvel)[ids]
+        self._ctrl[ids] = 0.0
+        self.batch.forward(ids)
+        info["feet_prev"] = self._site_xpos[:, self._feet].copy()
+        phys = self._phys(self._qpos[:, self._qadr].copy(), np.zeros(self.num_envs))
+        obs, info, _ = self._first_fn(info, phys)
+        info = jax.tree.map(np.asarray, info)
+        obs = {k: np.asarray(v) for k, v in obs.items()}
+        if not self.info:
+            self.info, self.obs = info, obs
+        else:
+            self.info = jax.tree.map(lambda new, old: _select_rows(ids, new, old), info, self.info)
+            self.obs = {k: _select_rows(ids, obs[k], self.obs[k]) for k in obs}
+        self.steps[ids] = 0
+        for k in self._episode:
+            self._episode[k][ids] = 0.0
+
+    def _phys(self, read_q: np.ndarray, torque_sq: np.ndarray) -> dict[str, np.ndarray]:
+        return {
+            "qpos": self._qpos.copy(),
+            "qvel": self._qvel.copy(),
+            "sensordata": self._sensordata.copy(),
+            "feet": self._site_xpos[:, self._feet].copy(),
+            "read_q": read_q,
+            "torque_sq": torque_sq,
+        }
+
+    def step(self, action: np.ndarray) -> StepResult:
+        """Advance every environment by one control step and auto-reset finished ones.
+
+        Args:
+            action: (N, A) actions in [-1, 1].
+        """
+        if not self.info:
+            raise RuntimeError("call reset() before step()")
+        task = self.task
+        action = np.asarray(action, np.float32)
+        if action.shape != (self.num_envs, task.action_size):
+            raise ValueError(
+                f"action must have shape ({self.num_envs}, {task.action_size}), got {action.shape}"
+            )
+        info = self.info
+        goal = np.asarray(self._control_fn(info, action), np.float64)
+        servo_info = {"servo_gain": info["servo_gain"], "servo_torque": info["servo_torque"]}
+        read_q = self._qpos[:, self._qadr].copy()
+        tsq = np.zeros(self.num_envs)
+        read_at = np.asarray(info["read_substep"])
+        failed = np.zeros(self.num_envs, bool)
+        for k in range(task.n_substeps):
+            q = self._qpos[:, self._qadr]
+            qd = self._qvel[:, self._dadr]
+            tau = task.servo(servo_info, goal, q, qd, xp=np)
+            tsq += np.sum(tau * tau, axis=-1)
+            self._ctrl[:, self._act] = tau
+            try:
+                self.batch.step()
+            except mujoco.batch.SimulationError as e:
+                failed[e.ids] = True
+            now = read_at == k
+            read_q[now] = self._qpos[now][:, self._qadr]
+        phys = self._phys(read_q, tsq / task.n_substeps)
+        if failed.any():  # MuJoCo kept these at their pre-step state; treat them as blown up
+            phys["qpos"][failed] = np.nan
+        obs, reward, done, metrics, new_info = self._observe_fn(info, action, goal, phys)
+        self.info = jax.tree.map(np.asarray, new_info)
+        obs = {k: np.asarray(v) for k, v in obs.items()}
+        reward, done = np.asarray(reward), np.asarray(done).copy()
+        metrics = {k: np.asarray(v) for k, v in metrics.items()}
+        self.nan_resets += int(np.sum(metrics["nan"] > 0))
+        self.steps += 1
+        truncated = (self.steps >= self.episode_length) & (done == 0)
+        done = np.where(truncated, 1.0, done).astype(np.float32)
+
+        if not self._episode:
+            self._episode = {k: np.zeros(self.num_envs) for k in ["return", "length", *metrics]}
+        self._episode["return"] += reward
+        self._episode["length"] += 1
+        for k, v in metrics.items():
+            self._episode[k] += v
+        episode = {k: v.copy() for k, v in self._episode.items()}
+        self.obs = obs
+        ids = np.flatnonzero(done)
+        self._reset_ids(ids)
+        return StepResult(
+            obs=self.obs,
+            reward=reward,
+            done=done,
+            truncated=truncated.astype(np.float32),
+            metrics=metrics,
+            episode=episode,
+        )
+
+
+def _select_rows(ids: np.ndarray, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+    out = np.array(old, copy=True)
+    out[ids] = new[ids]
+    return out

@@ -1,0 +1,664 @@
+"""HAntR velocity-command locomotion: the task logic shared by both physics backends.
+
+The task is written as pure JAX functions of one environment; the backends vmap and jit them:
+
+- :mod:`envs.mjx_env` runs them around ``mjx.step`` (pure JAX: jit, vmap, grad; accelerators),
+- :mod:`envs.batch_env` runs them around MuJoCo's thread-pooled C stepper ``mujoco.batch``.
+
+One control step of ``ctrl_dt`` is ``n_substeps`` physics steps of ``sim_dt``:
+
+1. :meth:`Locomotion.control` maps the action to 24 servo goals (joint targets, or foottip targets
+   through the JAX inverse kinematics), clipped to the joint limits and the Coxa cable limit.
+2. Before every physics step the AX-12A torque law :func:`envs.servo.servo_torque` turns goal,
+   angle and velocity into joint torques (:meth:`Locomotion.servo`).
+3. The joints are "read" ``read_latency`` before the end of the step, quantised to AX-12A ticks,
+   as the real bus returns them; :meth:`Locomotion.observe` builds observations, the reward
+   terms, termination and metrics from that reading and the physics state.
+
+Observations (a dict, as MuJoCo Playground and Brax use): ``"state"`` holds only what the robot
+has (joint ticks, regulating errors in ticks, previous action, command, gait phase, optionally
+the IMU); ``"privileged_state"`` adds the simulator's truth for a critic. The actor layout is
+:meth:`Locomotion.observation_layout`, the contract the exported bundle carries to the robot.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs import hantr_model
+from envs.servo import ServoParams, servo_torque
+from hantr_rl import kinematics, spec
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RewardScales:
+    """Weights of the named reward terms; the reward is ``ctrl_dt * sum(scale * term)``."""
+
+    tracking_lin_vel: float = 2.0
+    tracking_ang_vel: float = 1.0
+    lin_vel_z: float = -2.0
+    ang_vel_xy: float = -0.05
+    orientation: float = -5.0
+    height: float = -50.0
+    torques: float = -0.02
+    action_rate: float = -0.5
+    joint_limits: float = -2.0
+    feet_slip: float = -0.5
+    termination: float = -20.0
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward shaping: term weights and the width of the tracking kernels."""
+
+    scales: RewardScales = field(default_factory=RewardScales)
+    tracking_sigma: float = 0.02
+    """Width of ``exp(-err^2 / sigma)`` for velocity tracking [(m/s)^2 and (rad/s)^2]."""
+    soft_joint_limit: float = 0.9
+    """Fraction of each joint's range beyond which ``joint_limits`` penalises [-]."""
+
+
+@dataclass(frozen=True)
+class CommandConfig:
+    """Velocity commands: any direction of travel (the robot has none preferred)."""
+
+    max_speed: float = 0.35
+    """Largest commanded planar speed [m/s]; the heading is uniform on the circle."""
+    max_yaw_rate: float = 0.5
+    """Largest commanded yaw rate [rad/s]."""
+    zero_probability: float = 0.1
+    """Probability of a standing-still command [-]."""
+    resample_time: float = 5.0
+    """Commands are resampled this often within an episode [s]."""
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Observation noise beyond the AX-12A's tick quantisation."""
+
+    joint_ticks: float = 1.0
+    """Standard deviation of joint reading noise [ticks]."""
+    gyro: float = 0.05
+    """Standard deviation of gyro noise [rad/s]."""
+    gravity: float = 0.02
+    """Standard deviation of noise on the gravity direction [-]."""
+
+
+@dataclass(frozen=True)
+class RandomizationConfig:
+    """Domain randomisation ranges, sampled per episode (uniform on each interval)."""
+
+    enabled: bool = True
+    friction: tuple[float, float] = (0.5, 1.2)
+    """Sliding friction of the foottips [-]."""
+    link_mass_scale: tuple[float, float] = (0.9, 1.1)
+    """Scale on every link's mass (and inertia) [-]."""
+    payload: tuple[float, float] = (0.0, 0.45)
+    """Mass added to the torso [kg]: 0.45 kg brings the as-built robot to the autonomous one."""
+    tibia_length_delta: tuple[float, float] = (
+        -spec.TIBIA_LENGTH_TOLERANCE,
+        spec.TIBIA_LENGTH_TOLERANCE,
+    )
+    """Per-leg change of Tibia length [m] (the built robot's tubes were cut unevenly)."""
+    servo_gain_scale: tuple[float, float] = (0.8, 1.25)
+    """Per-joint scale on the servo stiffness (its compliance slope) [-]."""
+    servo_torque_scale: tuple[float, float] = (0.85, 1.0)
+    """Per-joint scale on the stall torque (battery voltage, wear) [-]."""
+    read_latency: tuple[float, float] = (0.002, 0.012)
+    """Age of the joint reading at the end of a control step [s]."""
+
+
+@dataclass(frozen=True)
+class LocomotionConfig:
+    """Everything the locomotion task can vary; see :func:`default_config`."""
+
+    ctrl_dt: float = 0.02
+    """Control period [s]: the runtime's default 50 Hz."""
+    sim_dt: float = 0.002
+    """Physics step [s]."""
+    episode_length: int = 1000
+    """Control steps per episode (20 s at 50 Hz)."""
+    action_mode: Literal["joint", "foottip"] = "joint"
+    """``joint``: goals = home pose + scale * action; ``foottip``: foot targets through the IKT."""
+    joint_action_scale: float = 0.35
+    """Joint-space action scale [rad per unit action]."""
+    foottip_action_scale: float = 0.05
+    """Foottip-space action scale [m per unit action]."""
+    cable_safe: bool = True
+    """Clip Coxa goals to +-90 deg (the real robot's cable limit)."""
+    use_imu: bool = True
+    """Give the actor the IMU (gyro and gravity direction)."""
+    gait_frequency: float = 1.5
+    """Frequency of the phase clock in the observation [Hz]."""
+    nominal_height: float = 0.0
+    """Torso height above the mean foot height to hold [m]; 0 means the home pose's."""
+    min_torso_clearance: float = 0.03
+    """Episode ends when the torso centre comes this close to the lowest foot [m]."""
+    max_tilt: float = math.radians(60.0)
+    """Episode ends when the torso tilts more than this [rad]."""
+    init_joint_noise: float = 0.05
+    """Uniform noise on the initial joint angles [rad]."""
+    init_clearance: float = 0.002
+    """Height of the lowest foot above the ground at reset [m]; the robot drops onto its feet."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    command: CommandConfig = field(default_factory=CommandConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    terrain: Literal["flat", "rough", "slope", "steps"] = "flat"
+    rough_amplitude: float = 0.04
+    """Peak-to-peak height of the rough terrain [m]."""
+    rough_seed: int = 0
+    slope_angle: float = math.radians(10.0)
+    payload: Literal["as_built", "autonomous"] = "as_built"
+
+    def __post_init__(self) -> None:
+        """Validate on the host, with messages that say what to fix."""
+        if not self.sim_dt > 0 or not self.ctrl_dt > 0:
+            raise ValueError(
+                f"ctrl_dt and sim_dt must be positive, got {self.ctrl_dt}, {self.sim_dt}"
+            )
+        ratio = self.ctrl_dt / self.sim_dt
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError(
+                f"ctrl_dt ({self.ctrl_dt}) must be a whole multiple of sim_dt ({self.sim_dt})"
+            )
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        if self.action_mode not in ("joint", "foottip"):
+            raise ValueError(f"action_mode must be 'joint' or 'foottip', got {self.action_mode!r}")
+        if self.terrain not in hantr_model.TERRAINS:
+            raise ValueError(f"terrain must be one of {hantr_model.TERRAINS}, got {self.terrain!r}")
+        lat = self.randomization.read_latency
+        if not 0.0 <= lat[0] <= lat[1] < self.ctrl_dt:
+            raise ValueError(
+                f"randomization.read_latency {lat} must satisfy 0 <= low <= high < ctrl_dt"
+            )
+
+    @property
+    def n_substeps(self) -> int:
+        """Physics steps per control step."""
+        return int(round(self.ctrl_dt / self.sim_dt))
+
+
+def default_config() -> LocomotionConfig:
+    """The default HAntR locomotion task: flat ground, joint actions, 50 Hz, 20 s episodes."""
+    return LocomotionConfig()
+
+
+# --------------------------------------------------------------------------------------------
+# The task
+# --------------------------------------------------------------------------------------------
+
+OBS_JOINT_TICK_SCALE = 1.0 / 256.0
+"""Joint ticks (relative to the home pose) in the observation, per tick."""
+OBS_ERROR_TICK_SCALE = 1.0 / 32.0
+"""Regulating error in the observation, per tick (32 ticks is the compliance slope)."""
+OBS_GYRO_SCALE = 0.5
+"""Gyro in the observation, per rad/s."""
+
+
+@dataclass(frozen=True)
+class ObsSegment:
+    """One named, contiguous part of the actor observation: ``obs = (raw - offset) * scale``."""
+
+    name: str
+    size: int
+    scale: float
+    description: str
+
+
+def _quat_rotate_inv(q: jax.Array, v: jax.Array) -> jax.Array:
+    """Rotate ``v`` from the world into the frame of unit quaternion ``q`` (w, x, y, z)."""
+    w, u = q[0], q[1:]
+    return v * (2.0 * w * w - 1.0) - 2.0 * w * jnp.cross(u, v) + 2.0 * u * jnp.dot(u, v)
+
+
+class Locomotion:
+    """The HAntR locomotion task on a MuJoCo model generated from the robot spec.
+
+    Args:
+        config: the task configuration (never mutated).
+        **model_options: extra :class:`envs.hantr_model.ModelOptions` for the MJCF.
+    """
+
+    def __init__(self, config: LocomotionConfig | None = None, **model_options: Any) -> None:
+        self.config = config if config is not None else default_config()
+        cfg = self.config
+        options = dict(
+            terrain=cfg.terrain,
+            payload=cfg.payload,
+            rough_amplitude=cfg.rough_amplitude,
+            rough_seed=cfg.rough_seed,
+            slope_angle=cfg.slope_angle,
+            timestep=cfg.sim_dt,
+        )
+        options.update(model_options)
+        self.mj_model: mujoco.MjModel = hantr_model.make_mj_model(**options)
+        self.idx = hantr_model.model_indices(self.mj_model)
+        m, idx = self.mj_model, self.idx
+        key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, hantr_model.KEY_HOME)
+        self.home_qpos = np.array(m.key_qpos[key])
+        self.home_q = self.home_qpos[idx.qpos_adr].reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
+        self.home_feet = kinematics.body_dkt(jnp.asarray(self.home_q))  # R0 [m], (6, 3)
+        self.nominal_height = (
+            cfg.nominal_height
+            if cfg.nominal_height > 0
+            else float(-np.asarray(self.home_feet)[0, 2])
+        )
+        lo = spec.JOINT_LOWER_CABLE_SAFE if cfg.cable_safe else spec.JOINT_LOWER
+        hi = spec.JOINT_UPPER_CABLE_SAFE if cfg.cable_safe else spec.JOINT_UPPER
+        self.goal_lo = np.tile(lo, spec.NUM_LEGS)
+        self.goal_hi = np.tile(hi, spec.NUM_LEGS)
+        self.home_ticks = spec.rad_to_ticks(self.home_qpos[idx.qpos_adr]).astype(np.float64)
+        self._foot_friction = float(m.geom_friction[idx.foot_geom_id[0], 0])
+        # Link bodies (everything but the world and the torso) for mass randomisation.
+        self._link_bodies = np.asarray(idx.link_body_id).reshape(-1)
+        # Foot sphere and site offsets inside the Tibia body: Tibia length changes move both
+        # along the knee-to-foot direction.
+        self._tibia_dir = m.site_pos[idx.foot_site_id] / np.linalg.norm(
+            m.site_pos[idx.foot_site_id], axis=-1, keepdims=True
+        )
+
+    # ---------------------------------------------------------------- sizes and layout
+    @property
+    def action_size(self) -> int:
+        """24 joint goals, or 18 foottip coordinates."""
+        return spec.NUM_JOINTS if self.config.action_mode == "joint" else 3 * spec.NUM_LEGS
+
+    @property
+    def n_substeps(self) -> int:
+        """Physics steps per control step."""
+        return self.config.n_substeps
+
+    def observation_layout(self) -> tuple[ObsSegment, ...]:
+        """The actor observation's segments, in order: the sim-to-real contract."""
+        segs = [
+            ObsSegment(
+                "joint_ticks",
+                spec.NUM_JOINTS,
+                OBS_JOINT_TICK_SCALE,
+                "present position minus the home pose [ticks], servo ID order",
+            ),
+            ObsSegment(
+                "regulating_error",
+                spec.NUM_JOINTS,
+                OBS_ERROR_TICK_SCALE,
+                "goal minus present position [ticks], servo ID order",
+            ),
+            ObsSegment("last_action", self.action_size, 1.0, "previous action"),
+            ObsSegment(
+                "command",
+                3,
+                1.0,
+                "vx / max_speed, vy / max_speed, yaw rate / max_yaw_rate, torso frame",
+            ),
+            ObsSegment("gait_phase", 2, 1.0, "sin and cos of the phase clock"),
+        ]
+        if self.config.use_imu:
+            segs += [
+                ObsSegment(
+                    "gyro", 3, OBS_GYRO_SCALE, "torso angular velocity [rad/s], torso frame"
+                ),
+                ObsSegment("gravity", 3, 1.0, "unit gravity direction in the torso frame"),
+            ]
+        return tuple(segs)
+
+    def observation_size(self) -> dict[str, int]:
+        """Sizes of the ``state`` and ``privileged_state`` observations."""
+        actor = sum(s.size for s in self.observation_layout())
+        return {"state": actor, "privileged_state": actor + self._privileged_extra}
+
+    _privileged_extra = 24 + 24 + 3 + 3 + 3 + 1 + 6 + 18 + 4
+
+    # ---------------------------------------------------------------- randomisation
+    def sample_randomization(self, rng: jax.Array) -> dict[str, jax.Array]:
+        """Draw one episode's physical parameters (pure); the nominal ones when disabled.
+
+        Returns foottip ``friction`` [-], ``link_mass_scale`` [-], torso ``payload`` [kg],
+        per-leg ``tibia_delta`` (6,) [m], per-joint ``servo_gain`` and ``servo_torque`` scales
+        (24,) [-] and the joint ``read_latency`` [s].
+        """
+        r = self.config.randomization
+        if not r.enabled:
+            return {
+                "friction": jnp.asarray(self._foot_friction),
+                "link_mass_scale": jnp.asarray(1.0),
+                "payload": jnp.asarray(0.0),
+                "tibia_delta": jnp.zeros(spec.NUM_LEGS),
+                "servo_gain": jnp.ones(spec.NUM_JOINTS),
+                "servo_torque": jnp.ones(spec.NUM_JOINTS),
+                "read_latency": jnp.asarray(0.5 * sum(r.read_latency)),
+            }
+        ks = jax.random.split(rng, 7)
+
+        def u(k: jax.Array, lo_hi: tuple[float, float], shape: tuple[int, ...] = ()) -> jax.Array:
+            return jax.random.uniform(k, shape, minval=lo_hi[0], maxval=lo_hi[1])
+
+        return {
+            "friction": u(ks[0], r.friction),
+            "link_mass_scale": u(ks[1], r.link_mass_scale),
+            "payload": u(ks[2], r.payload),
+            "tibia_delta": u(ks[3], r.tibia_length_delta, (spec.NUM_LEGS,)),
+            "servo_gain": u(ks[4], r.servo_gain_scale, (spec.NUM_JOINTS,)),
+            "servo_torque": u(ks[5], r.servo_torque_scale, (spec.NUM_JOINTS,)),
+            "read_latency": u(ks[6], r.read_latency),
+        }
+
+    def model_fields(self, xp: Any = np) -> dict[str, Any]:
+        """The nominal values of the model fields :meth:`randomize_fields` changes."""
+        m = self.mj_model
+        return {
+            "geom_friction": xp.asarray(m.geom_friction),
+            "body_mass": xp.asarray(m.body_mass),
+            "body_inertia": xp.asarray(m.body_inertia),
+            "geom_pos": xp.asarray(m.geom_pos),
+            "site_pos": xp.asarray(m.site_pos),
+        }
+
+    def randomize_fields(
+        self, fields: dict[str, Any], sample: dict[str, Any], xp: Any = jnp
+    ) -> dict[str, Any]:
+        """Apply one draw of :meth:`sample_randomization` to nominal model fields (pure).
+
+        Written over ``xp`` so that MJX (``jax.numpy``, vmapped) and the CPU batch (``numpy``,
+        per simulation) change the model identically.
+        """
+        idx = self.idx
+        foot_g, foot_s, torso = idx.foot_geom_id, idx.foot_site_id, idx.torso_body_id
+        out = dict(fields)
+        fr = fields["geom_friction"]
+        out["geom_friction"] = _set_rows(
+            xp, fr, foot_g, 0, xp.full(len(foot_g), 1.0) * sample["friction"]
+        )
+        scale = xp.ones(fields["body_mass"].shape[0])
+        scale = _set(xp, scale, self._link_bodies, sample["link_mass_scale"])
+        mass = fields["body_mass"] * scale
+        mass = _set(xp, mass, np.array([torso]), mass[torso] + sample["payload"])
+        out["body_mass"] = mass
+        out["body_inertia"] = fields["body_inertia"] * scale[:, None]
+        shift = xp.asarray(self._tibia_dir) * sample["tibia_delta"][:, None]  # (6, 3)
+        out["geom_pos"] = _add_rows(xp, fields["geom_pos"], foot_g, shift)
+        out["site_pos"] = _add_rows(xp, fields["site_pos"], foot_s, shift)
+        return out
+
+    # ---------------------------------------------------------------- episode start
+    def reset(self, rng: jax.Array) -> tuple[dict[str, Any], jax.Array, jax.Array]:
+        """Start an episode (pure): ``(info, qpos, qvel)``.
+
+        ``info`` holds the task state (command, phase, previous action, goals, latency, servo
+        randomisation, the RNG); the backend puts ``qpos`` and ``qvel`` into the simulator.
+        """
+        cfg = self.config
+        k_cmd, k_q, k_yaw, k_rand, k_next = jax.random.split(rng, 5)
+        qpos = jnp.asarray(self.home_qpos)
+        adr = jnp.asarray(self.idx.qpos_adr)
+        q = qpos[adr] + jax.random.uniform(
+            k_q, (spec.NUM_JOINTS,), minval=-cfg.init_joint_noise, maxval=cfg.init_joint_noise
+        )
+        q = jnp.clip(q, self.goal_lo, self.goal_hi)
+        qpos = qpos.at[adr].set(q)
+        # Put the lowest foot of the perturbed pose init_clearance above the ground: no foot
+        # starts inside the terrain, and none starts exactly at contact distance zero, where
+        # collision codes (C MuJoCo, MJX) may disagree on whether the contact exists.
+        feet_z = kinematics.body_dkt(q)[:, 2]
+        fq0 = self.idx.free_qpos_adr
+        lift = jnp.max(self.home_feet[:, 2] - feet_z) + cfg.init_clearance
+        qpos = qpos.at[fq0 + 2].add(lift)
+        yaw = jax.random.uniform(k_yaw, (), minval=-math.pi, maxval=math.pi)
+        fq = self.idx.free_qpos_adr
+        qpos = qpos.at[fq + 3 : fq + 7].set(
+            jnp.array([jnp.cos(0.5 * yaw), 0.0, 0.0, jnp.sin(0.5 * yaw)])
+        )
+        qvel = jnp.zeros(self.mj_model.nv)
+        sample = self.sample_randomization(k_rand)
+        latency_steps = jnp.round(sample["read_latency"] / cfg.sim_dt).astype(jnp.int32)
+        ticks = jnp.round(q / spec.AX12_RAD_PER_TICK) + spec.AX12_CENTER_TICK
+        info = {
+            "rng": k_next,
+            "command": self.sample_command(k_cmd),
+            "step": jnp.zeros((), jnp.int32),
+            "phase": jnp.zeros(()),
+            "last_action": jnp.zeros(self.action_size),
+            "goal": q,
+            "present_ticks": ticks,
+            "read_substep": jnp.clip(cfg.n_substeps - 1 - latency_steps, 0, cfg.n_substeps - 1),
+            "servo_gain": sample["servo_gain"],
+            "servo_torque": sample["servo_torque"],
+            "randomization": sample,
+            "feet_prev": jnp.zeros((spec.NUM_LEGS, 3)),
+            "torque_sq": jnp.zeros(()),
+        }
+        return info, qpos, qvel
+
+    def sample_command(self, rng: jax.Array) -> jax.Array:
+        """A velocity command (vx, vy, yaw rate) in the torso frame [m/s, m/s, rad/s]."""
+        c = self.config.command
+        k_dir, k_speed, k_yaw, k_zero = jax.random.split(rng, 4)
+        heading = jax.random.uniform(k_dir, (), minval=-math.pi, maxval=math.pi)
+        speed = c.max_speed * jnp.sqrt(jax.random.uniform(k_speed, ()))
+        yaw = jax.random.uniform(k_yaw, (), minval=-c.max_yaw_rate, maxval=c.max_yaw_rate)
+        cmd = jnp.array([speed * jnp.cos(heading), speed * jnp.sin(heading), yaw])
+        return jnp.where(jax.random.uniform(k_zero, ()) < c.zero_probability, 0.0, cmd)
+
+    # ---------------------------------------------------------------- one control step
+    def control(self, info: dict[str, Any], action: jax.Array) -> jax.Array:
+        """Servo goals for ``action`` (pure): (24,) [rad] in servo ID order, within the limits."""
+        cfg = self.config
+        action = jnp.clip(action, -1.0, 1.0)
+        if cfg.action_mode == "joint":
+            goal = jnp.asarray(self.home_q).reshape(-1) + cfg.joint_action_scale * action
+        else:
+            targets = self.home_feet + cfg.foottip_action_scale * action.reshape(spec.NUM_LEGS, 3)
+            q, status = kinematics.body_ikt(targets, jnp.array([0.0, 0.0, -1.0]))
+            ok = (status == kinematics.IKStatus.OK)[:, None]
+            prev = info["goal"].reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
+            goal = jnp.where(ok, q, prev).reshape(-1)
+        return jnp.clip(goal, self.goal_lo, self.goal_hi)
+
+    def servo(self, info: dict[str, Any], goal: Any, q: Any, qd: Any, xp: Any = jnp) -> Any:
+        """Joint torques of the 24 AX-12A servos [N m] (pure, over ``xp``)."""
+        params = ServoParams(
+            compliance_slope=32.0 / info["servo_gain"],
+            stall_torque=spec.AX12_STALL_TORQUE * info["servo_torque"],
+        )
+        return servo_torque(goal, q, qd, params, xp=xp)
+
+    def read_joints(self, info: dict[str, Any], q: jax.Array, rng: jax.Array) -> jax.Array:
+        """A bus reading of the joint angles: AX-12A ticks with noise, quantised (24,)."""
+        noise = self.config.noise.joint_ticks * jax.random.normal(rng, q.shape)
+        ticks = jnp.round(q / spec.AX12_RAD_PER_TICK + noise) + spec.AX12_CENTER_TICK
+        return jnp.clip(ticks, 0, spec.AX12_TICKS - 1)
+
+    def observe(
+        self,
+        info: dict[str, Any],
+        action: jax.Array,
+        goal: jax.Array,
+        phys: dict[str, jax.Array],
+    ) -> tuple[dict[str, jax.Array], jax.Array, jax.Array, dict[str, jax.Array], dict[str, Any]]:
+        """Observations, reward, termination and metrics after one control step (pure).
+
+        Args:
+            info: the task state before this step.
+            action: the action applied, (A,).
+            goal: the servo goals applied, (24,) [rad].
+            phys: the simulator's state after the step: ``qpos``, ``qvel``, ``sensordata``,
+                ``feet`` (foot site positions in the world, (6, 3) [m]), ``read_q`` (joint
+                angles at the reading instant, (24,) [rad]) and ``torque_sq`` (sum over the
+                substeps of the squared joint torques, mean over substeps [N^2 m^2]).
+
+        Returns:
+            ``(obs, reward, done, metrics, info)``.
+        """
+        cfg, idx = self.config, self.idx
+        rng, k_read, k_gyro, k_grav, k_cmd = jax.random.split(info["rng"], 5)
+        qpos, qvel, sd = phys["qpos"], phys["qvel"], phys["sensordata"]
+        fq, fd = idx.free_qpos_adr, idx.free_dof_adr
+        pos, quat = qpos[fq : fq + 3], qpos[fq + 3 : fq + 7]
+        quat = quat / jnp.linalg.norm(quat)
+        lin_vel = _quat_rotate_inv(quat, qvel[fd : fd + 3])  # torso frame [m/s]
+        ang_vel = qvel[fd + 3 : fd + 6]  # torso frame (free joint convention) [rad/s]
+        gravity = _quat_rotate_inv(quat, jnp.array([0.0, 0.0, -1.0]))
+        q = qpos[jnp.asarray(idx.qpos_adr)]
+        qd = qvel[jnp.asarray(idx.dof_adr)]
+        touch = sd[jnp.asarray(idx.touch_adr)]
+        contact = touch > 1e-3
+        feet = phys["feet"]
+
+        ticks = self.read_joints(info, phys["read_q"], k_read)
+        goal_ticks = jnp.round(goal / spec.AX12_RAD_PER_TICK) + spec.AX12_CENTER_TICK
+        phase = jnp.mod(
+            info["phase"] + 2.0 * math.pi * cfg.gait_frequency * cfg.ctrl_dt, 2.0 * math.pi
+        )
+        cmd = info["command"]
+        cmd_scale = jnp.array(
+            [cfg.command.max_speed, cfg.command.max_speed, cfg.command.max_yaw_rate]
+        )
+        parts = [
+            (ticks - self.home_ticks) * OBS_JOINT_TICK_SCALE,
+            (goal_ticks - ticks) * OBS_ERROR_TICK_SCALE,
+            action,
+            cmd / jnp.maximum(cmd_scale, 1e-6),
+            jnp.array([jnp.sin(phase), jnp.cos(phase)]),
+        ]
+        if cfg.use_imu:
+            gyro = sd[jnp.asarray(idx.gyro_adr)] + cfg.noise.gyro * jax.random.normal(k_gyro, (3,))
+            g_noisy = gravity + cfg.noise.gravity * jax.random.normal(k_grav, (3,))
+            parts += [gyro * OBS_GYRO_SCALE, g_noisy / jnp.linalg.norm(g_noisy)]
+        actor = jnp.concatenate(parts)
+        feet_rel = jax.vmap(lambda f: _quat_rotate_inv(quat, f - pos))(feet)
+        rnd = info["randomization"]
+        privileged = jnp.concatenate(
+            [
+                actor,
+                q,
+                qd * 0.1,
+                lin_vel,
+                ang_vel,
+                gravity,
+                pos[2:3],
+                contact.astype(actor.dtype),
+                feet_rel.reshape(-1),
+                jnp.stack(
+                    [
+                        rnd["friction"],
+                        rnd["link_mass_scale"],
+                        rnd["payload"],
+                        rnd["read_latency"] * 100.0,
+                    ]
+                ),
+            ]
+        )
+
+        # Reward terms.
+        rc = cfg.reward
+        sig = rc.tracking_sigma
+        mean_foot_z = jnp.mean(feet[:, 2])
+        height = pos[2] - mean_foot_z
+        ref = 0.5 * (self.goal_hi + self.goal_lo)
+        half = 0.5 * (self.goal_hi - self.goal_lo) * rc.soft_joint_limit
+        foot_vel = (feet - info["feet_prev"]) / cfg.ctrl_dt
+        first = info["step"] == 0
+        terms = {
+            "tracking_lin_vel": jnp.exp(-jnp.sum(jnp.square(cmd[:2] - lin_vel[:2])) / sig),
+            "tracking_ang_vel": jnp.exp(-jnp.square(cmd[2] - ang_vel[2]) / sig),
+            "lin_vel_z": jnp.square(lin_vel[2]),
+            "ang_vel_xy": jnp.sum(jnp.square(ang_vel[:2])),
+            "orientation": jnp.sum(jnp.square(gravity[:2])),
+            "height": jnp.square(height - self.nominal_height),
+            "torques": phys["torque_sq"],
+            "action_rate": jnp.sum(jnp.square(action - info["last_action"])),
+            "joint_limits": jnp.sum(jnp.maximum(jnp.abs(q - ref) - half, 0.0)),
+            "feet_slip": jnp.where(
+                first, 0.0, jnp.sum(contact * jnp.sum(jnp.square(foot_vel[:, :2]), axis=-1))
+            ),
+        }
+        finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
+        tilted = -gravity[2] < math.cos(cfg.max_tilt)
+        low = pos[2] - jnp.min(feet[:, 2]) < cfg.min_torso_clearance
+        done = tilted | low | ~finite
+        terms["termination"] = done.astype(actor.dtype)
+        scales = dataclasses.asdict(rc.scales)
+        terms = {k: jnp.where(finite, v, 0.0) for k, v in terms.items()}
+        reward = cfg.ctrl_dt * sum(scales[k] * v for k, v in terms.items())
+        reward = jnp.where(finite, reward, 0.0)
+
+        step = info["step"] + 1
+        resample = jnp.mod(step, max(1, int(round(cfg.command.resample_time / cfg.ctrl_dt)))) == 0
+        new_info = dict(info)
+        new_info.update(
+            rng=rng,
+            step=step,
+            phase=phase,
+            last_action=action,
+            goal=goal,
+            present_ticks=ticks,
+            feet_prev=feet,
+            command=jnp.where(resample, self.sample_command(k_cmd), cmd),
+        )
+        obs = {
+            "state": jnp.where(finite, actor, 0.0),
+            "privileged_state": jnp.where(finite, privileged, 0.0),
+        }
+        metrics = {f"reward/{k}": v for k, v in terms.items()}
+        metrics.update(
+            {
+                "speed_error": jnp.linalg.norm(cmd[:2] - lin_vel[:2]),
+                "forward_speed": lin_vel[0],
+                "torso_height": height,
+                "nan": (~finite).astype(actor.dtype),
+                "fall": (tilted | low).astype(actor.dtype),
+            }
+        )
+        return obs, reward, done.astype(actor.dtype), metrics, new_info
+
+    def first_observation(
+        self, info: dict[str, Any], phys: dict[str, jax.Array]
+    ) -> tuple[dict[str, jax.Array], dict[str, Any], dict[str, jax.Array]]:
+        """Observation at the start of an episode (pure): ``(obs, info, zeroed metrics)``.
+
+        ``phys`` is the simulator's state at reset (``read_q`` its joint angles, ``torque_sq``
+        zero); only the RNG of ``info`` advances.
+        """
+        obs, _, _, metrics, after = self.observe(
+            info, jnp.zeros(self.action_size), info["goal"], phys
+        )
+        info = dict(info)
+        info["rng"] = after["rng"]
+        return obs, info, jax.tree.map(jnp.zeros_like, metrics)
+
+
+def _set(xp: Any, a: Any, index: np.ndarray, value: Any) -> Any:
+    if xp is np:
+        a = np.array(a, dtype=float)
+        a[index] = value
+        return a
+    return a.at[index].set(value)
+
+
+def _set_rows(xp: Any, a: Any, rows: np.ndarray, col: int, value: Any) -> Any:
+    if xp is np:
+        a = np.array(a, dtype=float)
+        a[rows, col] = value
+        return a
+    return a.at[rows, col].set(value)
+
+
+def _add_rows(xp: Any, a: Any, rows: np.ndarray, value: Any) -> Any:
+    if xp is np:
+        a = np.array(a, dtype=float)
+        a[rows] += value
+        return a
+    return a.at[rows].add(value)
