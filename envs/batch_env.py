@@ -26,6 +26,14 @@ import numpy as np
 
 from envs.locomotion import Locomotion, LocomotionConfig
 
+_BAD_STATE_WARNINGS = np.array(
+    [
+        mujoco.mjtWarning.mjWARN_BADQPOS.value,
+        mujoco.mjtWarning.mjWARN_BADQVEL.value,
+        mujoco.mjtWarning.mjWARN_BADQACC.value,
+    ]
+)
+
 
 @dataclass
 class StepResult:
@@ -186,6 +194,7 @@ class BatchLocomotion:
         tsq = np.zeros(self.num_envs)
         read_at = np.asarray(info["read_substep"])
         failed = np.zeros(self.num_envs, bool)
+        warnings_before = self.batch.warning[:, _BAD_STATE_WARNINGS, 1].sum(axis=1)
         for k in range(task.n_substeps):
             q = self._qpos[:, self._qadr]
             qd = self._qvel[:, self._dadr]
@@ -198,6 +207,9 @@ class BatchLocomotion:
                 failed[e.ids] = True
             now = read_at == k
             read_q[now] = self._qpos[now][:, self._qadr]
+        # MuJoCo resets a simulation whose state became non-finite (with a warning) instead of
+        # raising: count those as blow-ups too, or they would silently teleport the robot.
+        failed |= self.batch.warning[:, _BAD_STATE_WARNINGS, 1].sum(axis=1) > warnings_before
         phys = self._phys(read_q, tsq / task.n_substeps)
         if failed.any():  # MuJoCo kept these at their pre-step state; treat them as blown up
             phys["qpos"][failed] = np.nan

@@ -318,9 +318,25 @@ class Locomotion:
     def observation_size(self) -> dict[str, int]:
         """Sizes of the ``state`` and ``privileged_state`` observations."""
         actor = sum(s.size for s in self.observation_layout())
-        return {"state": actor, "privileged_state": actor + self._privileged_extra}
+        extra = sum(s.size for s in self.privileged_layout())
+        return {"state": actor, "privileged_state": actor + extra}
 
-    _privileged_extra = 24 + 24 + 3 + 3 + 3 + 1 + 6 + 18 + 4
+    @staticmethod
+    def privileged_layout() -> tuple[ObsSegment, ...]:
+        """What the critic sees after the actor's observation: the simulator's truth."""
+        return (
+            ObsSegment("joint_pos", spec.NUM_JOINTS, 1.0, "true joint angles [rad]"),
+            ObsSegment("joint_vel", spec.NUM_JOINTS, 0.1, "true joint velocities [rad/s]"),
+            ObsSegment("lin_vel", 3, 1.0, "torso linear velocity [m/s], torso frame"),
+            ObsSegment("ang_vel", 3, 1.0, "torso angular velocity [rad/s], torso frame"),
+            ObsSegment("gravity", 3, 1.0, "true gravity direction, torso frame"),
+            ObsSegment("height", 1, 1.0, "torso height in the world [m]"),
+            ObsSegment("contact", spec.NUM_LEGS, 1.0, "true foot contacts (0 or 1)"),
+            ObsSegment("feet", 3 * spec.NUM_LEGS, 1.0, "foot positions [m], torso frame"),
+            ObsSegment(
+                "randomization", 4, 1.0, "friction, mass scale, payload [kg], latency [10 ms]"
+            ),
+        )
 
     # ---------------------------------------------------------------- randomisation
     def sample_randomization(self, rng: jax.Array) -> dict[str, jax.Array]:
