@@ -130,8 +130,11 @@ class LocomotionConfig:
     """Physics step [s]."""
     episode_length: int = 1000
     """Control steps per episode (20 s at 50 Hz)."""
-    action_mode: Literal["joint", "foottip"] = "joint"
-    """``joint``: goals = home pose + scale * action; ``foottip``: foot targets through the IKT."""
+    action_mode: Literal["joint", "foottip", "joint_absolute"] = "joint"
+    """``joint``: goals = home pose + scale * action, action in [-1, 1];
+    ``foottip``: foot targets = home feet + scale * action through the IKT;
+    ``joint_absolute``: the action is the 24 servo goals in radians (for scripted gaits such as
+    the thesis's tripod, and for replaying the robot's own commands)."""
     joint_action_scale: float = 0.35
     """Joint-space action scale [rad per unit action]."""
     foottip_action_scale: float = 0.05
@@ -176,8 +179,11 @@ class LocomotionConfig:
             )
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
-        if self.action_mode not in ("joint", "foottip"):
-            raise ValueError(f"action_mode must be 'joint' or 'foottip', got {self.action_mode!r}")
+        if self.action_mode not in ("joint", "foottip", "joint_absolute"):
+            raise ValueError(
+                "action_mode must be 'joint', 'foottip' or 'joint_absolute', "
+                f"got {self.action_mode!r}"
+            )
         if self.terrain not in hantr_model.TERRAINS:
             raise ValueError(f"terrain must be one of {hantr_model.TERRAINS}, got {self.terrain!r}")
         lat = self.randomization.read_latency
@@ -275,7 +281,7 @@ class Locomotion:
     @property
     def action_size(self) -> int:
         """24 joint goals, or 18 foottip coordinates."""
-        return spec.NUM_JOINTS if self.config.action_mode == "joint" else 3 * spec.NUM_LEGS
+        return 3 * spec.NUM_LEGS if self.config.action_mode == "foottip" else spec.NUM_JOINTS
 
     @property
     def n_substeps(self) -> int:
@@ -446,7 +452,9 @@ class Locomotion:
             "command": self.sample_command(k_cmd),
             "step": jnp.zeros((), jnp.int32),
             "phase": jnp.zeros(()),
-            "last_action": jnp.zeros(self.action_size),
+            "last_action": q
+            if cfg.action_mode == "joint_absolute"
+            else jnp.zeros(self.action_size),
             "goal": q,
             "present_ticks": ticks,
             "read_substep": jnp.clip(cfg.n_substeps - 1 - latency_steps, 0, cfg.n_substeps - 1),
@@ -472,6 +480,8 @@ class Locomotion:
     def control(self, info: dict[str, Any], action: jax.Array) -> jax.Array:
         """Servo goals for ``action`` (pure): (24,) [rad] in servo ID order, within the limits."""
         cfg = self.config
+        if cfg.action_mode == "joint_absolute":
+            return jnp.clip(action, self.goal_lo, self.goal_hi)
         action = jnp.clip(action, -1.0, 1.0)
         if cfg.action_mode == "joint":
             goal = jnp.asarray(self.home_q).reshape(-1) + cfg.joint_action_scale * action
