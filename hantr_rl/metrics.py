@@ -1,0 +1,234 @@
+"""Rollout metrics for batched episodes, and means with 95% confidence intervals.
+
+Every function takes time-major arrays, ``(T, N, ...)``: ``T`` control steps of period ``dt``
+of ``N`` episodes (seeds). Per-episode values come back as ``(N,)``; :func:`summarize` turns
+them into a mean with a 95% Student-t interval over the episodes.
+
+Definitions (the benchmark and the thesis experiments use them as written here):
+
+- **Foot strikes** are judged per leg against the simulator's true contacts. A *touchdown* is a
+  rising edge of the true contact of a leg that was swinging; a *detection* is a rising edge of
+  the detector's output. A detection is a true positive when the foot is in contact at that step;
+  otherwise it is a **midair stop** (a false strike: the gait freezes the leg in the air). A
+  touchdown is recalled when a detection follows it within ``window`` steps, before the foot
+  lifts again; the **latency** is the time from touchdown to that detection.
+- A **body lift** is a rising edge of the torso rising more than ``lift_threshold`` above its
+  episode median: the symptom of a strike detected late, when the descending leg pushes the
+  robot up.
+- **Foot slip** is the mean horizontal speed of feet in true contact.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A mean with its 95% confidence interval over episodes."""
+
+    mean: float
+    low: float
+    high: float
+    n: int
+
+    def __str__(self) -> str:
+        """``mean [low, high]`` with four significant digits."""
+        return f"{self.mean:.4g} [{self.low:.4g}, {self.high:.4g}]"
+
+
+# Two-sided 97.5% quantiles of Student's t for small samples; the normal 1.96 beyond.
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
+         9: 2.262, 10: 2.228, 12: 2.179, 15: 2.131, 20: 2.086, 25: 2.060, 30: 2.042, 40: 2.021,
+         60: 2.000, 120: 1.980}  # fmt: skip
+
+
+def _t975(dof: int) -> float:
+    if dof <= 0:
+        return math.nan
+    keys = sorted(_T975)
+    for k in keys:
+        if dof <= k:
+            return _T975[k]
+    return 1.96
+
+
+def summarize(values: np.ndarray) -> Interval:
+    """Mean and 95% Student-t confidence interval of per-episode ``values`` (N,); NaNs dropped."""
+    v = np.asarray(values, dtype=float).reshape(-1)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return Interval(math.nan, math.nan, math.nan, 0)
+    mean = float(v.mean())
+    if v.size == 1:
+        return Interval(mean, math.nan, math.nan, 1)
+    half = _t975(v.size - 1) * float(v.std(ddof=1)) / math.sqrt(v.size)
+    return Interval(mean, mean - half, mean + half, int(v.size))
+
+
+def _check(name: str, a: np.ndarray, ndim: int) -> np.ndarray:
+    a = np.asarray(a)
+    if a.ndim != ndim:
+        raise ValueError(f"{name} must be time-major with {ndim} dimensions, got shape {a.shape}")
+    return a
+
+
+def speed_along(torso_xy: np.ndarray, heading: np.ndarray, dt: float) -> np.ndarray:
+    """Mean speed along ``heading`` [m/s] per episode: displacement over duration.
+
+    Args:
+        torso_xy: torso position in the world (T, N, 2) [m].
+        heading: direction of travel, unit vectors (N, 2) or angles (N,) [rad].
+        dt: control period [s].
+    """
+    torso_xy = _check("torso_xy", torso_xy, 3)
+    heading = np.asarray(heading, dtype=float)
+    if heading.ndim == 1:
+        heading = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    disp = torso_xy[-1] - torso_xy[0]
+    return np.einsum("ni,ni->n", disp, heading) / (dt * (torso_xy.shape[0] - 1))
+
+
+def tracking_error(velocity_xy: np.ndarray, command_xy: np.ndarray) -> np.ndarray:
+    """Mean norm of the planar velocity error [m/s] per episode, (T, N, 2) each -> (N,)."""
+    velocity_xy = _check("velocity_xy", velocity_xy, 3)
+    return np.linalg.norm(velocity_xy - np.asarray(command_xy), axis=-1).mean(axis=0)
+
+
+def height_std(torso_z: np.ndarray) -> np.ndarray:
+    """Standard deviation of torso height over time [m] per episode, (T, N) -> (N,)."""
+    return _check("torso_z", torso_z, 2).std(axis=0)
+
+
+def _rising(x: np.ndarray) -> np.ndarray:
+    x = x.astype(bool)
+    prev = np.concatenate([np.zeros_like(x[:1]), x[:-1]], axis=0)
+    return x & ~prev
+
+
+@dataclass(frozen=True)
+class StrikeStats:
+    """Foot-strike detection against true contacts, per episode (N,) each.
+
+    Attributes:
+        precision: true detections / all detections (NaN with no detection).
+        recall: recalled touchdowns / touchdowns (NaN with no touchdown).
+        latency: mean touchdown-to-detection delay of recalled touchdowns [s].
+        midair_stops: detections with the foot in the air, per second [1/s].
+        detections: number of detections.
+        touchdowns: number of touchdowns.
+    """
+
+    precision: np.ndarray
+    recall: np.ndarray
+    latency: np.ndarray
+    midair_stops: np.ndarray
+    detections: np.ndarray
+    touchdowns: np.ndarray
+
+
+def strike_stats(
+    detected: np.ndarray,
+    contact: np.ndarray,
+    swinging: np.ndarray,
+    dt: float,
+    window: int = 10,
+) -> StrikeStats:
+    """Score a strike detector against the simulator's true contacts.
+
+    Args:
+        detected: detector output per leg (T, N, L), truthy while a strike is signalled.
+        contact: true foot contact (T, N, L).
+        swinging: whether each leg is in its swing phase (T, N, L); touchdowns of support legs
+            (e.g. re-contact after a slip) are not strikes to detect.
+        dt: control period [s].
+        window: steps after a touchdown within which a detection recalls it.
+    """
+    detected = _check("detected", detected, 3).astype(bool)
+    contact = _check("contact", contact, 3).astype(bool)
+    swinging = _check("swinging", swinging, 3).astype(bool)
+    if not (detected.shape == contact.shape == swinging.shape):
+        raise ValueError(
+            f"detected {detected.shape}, contact {contact.shape} and swinging {swinging.shape} "
+            "must have the same (T, N, L) shape"
+        )
+    t_len, n, _ = detected.shape
+    det = _rising(detected)
+    touch = _rising(contact) & swinging
+    true_det = det & contact
+    n_det = det.sum(axis=(0, 2))
+    n_true = true_det.sum(axis=(0, 2))
+    n_touch = touch.sum(axis=(0, 2))
+    recalled = np.zeros(n)
+    lat_sum = np.zeros(n)
+    for t in np.argwhere(touch):
+        ti, ni, li = t
+        end = min(t_len, ti + window + 1)
+        seg_det = det[ti:end, ni, li]
+        seg_contact = contact[ti:end, ni, li]
+        lifted = np.flatnonzero(~seg_contact)
+        stop = lifted[0] if lifted.size else seg_det.size
+        hits = np.flatnonzero(seg_det[:stop])
+        # A detection already on at touchdown (a rising edge before it) counts as immediate.
+        already = detected[ti, ni, li] and not det[ti, ni, li]
+        if hits.size:
+            recalled[ni] += 1
+            lat_sum[ni] += hits[0] * dt
+        elif already:
+            recalled[ni] += 1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(n_det > 0, n_true / np.maximum(n_det, 1), np.nan)
+        recall = np.where(n_touch > 0, recalled / np.maximum(n_touch, 1), np.nan)
+        latency = np.where(recalled > 0, lat_sum / np.maximum(recalled, 1), np.nan)
+    duration = t_len * dt
+    return StrikeStats(
+        precision=precision,
+        recall=recall,
+        latency=latency,
+        midair_stops=(n_det - n_true) / duration,
+        detections=n_det,
+        touchdowns=n_touch,
+    )
+
+
+def body_lifts(torso_z: np.ndarray, lift_threshold: float = 0.005) -> np.ndarray:
+    """Number of times per episode the torso rises ``lift_threshold`` [m] above its median."""
+    z = _check("torso_z", torso_z, 2)
+    return _rising(z - np.median(z, axis=0) > lift_threshold).sum(axis=0)
+
+
+def torque_effort(torque_sq: np.ndarray, dt: float) -> np.ndarray:
+    """Time integral of the summed squared joint torques per second [N^2 m^2].
+
+    Args:
+        torque_sq: sum over joints of squared torques at each step (T, N) [N^2 m^2].
+        dt: control period [s].
+    """
+    t = _check("torque_sq", torque_sq, 2)
+    return t.sum(axis=0) * dt / (t.shape[0] * dt)
+
+
+def foot_slip(feet_xy: np.ndarray, contact: np.ndarray, dt: float) -> np.ndarray:
+    """Mean horizontal speed of feet in contact [m/s] per episode.
+
+    Args:
+        feet_xy: foot positions in the world (T, N, L, 2) [m].
+        contact: true contact (T, N, L).
+        dt: control period [s].
+    """
+    feet_xy = _check("feet_xy", feet_xy, 4)
+    contact = _check("contact", contact, 3).astype(bool)
+    speed = np.linalg.norm(np.diff(feet_xy, axis=0), axis=-1) / dt  # (T-1, N, L)
+    both = contact[1:] & contact[:-1]  # in contact across the step
+    with np.errstate(invalid="ignore"):
+        return np.where(
+            both.any(axis=(0, 2)), (speed * both).sum(axis=(0, 2)) / both.sum(axis=(0, 2)), 0.0
+        )
+
+
+def falls(fell: np.ndarray) -> np.ndarray:
+    """Whether each episode fell (tipped or touched down with the torso), (T, N) -> (N,) 0/1."""
+    return _check("fell", fell, 2).astype(bool).any(axis=0).astype(float)

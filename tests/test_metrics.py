@@ -1,0 +1,94 @@
+"""Rollout metrics on hand-built episodes whose answers are known."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hantr_rl import metrics
+
+DT = 0.02
+
+
+def test_summarize_matches_student_t():
+    iv = metrics.summarize([1.0, 2.0, 3.0, 4.0])
+    half = 3.182 * np.std([1, 2, 3, 4], ddof=1) / 2.0  # t(0.975, 3 dof)
+    assert iv.mean == 2.5 and iv.n == 4
+    assert iv.low == pytest.approx(2.5 - half) and iv.high == pytest.approx(2.5 + half)
+    assert metrics.summarize([np.nan, 5.0]).n == 1 and math.isnan(metrics.summarize([]).mean)
+    big = metrics.summarize(np.arange(1000.0))
+    assert (big.high - big.mean) == pytest.approx(
+        1.96 * np.std(np.arange(1000.0), ddof=1) / math.sqrt(1000)
+    )
+
+
+def test_speed_tracking_height():
+    t = np.arange(51) * DT
+    xy = np.zeros((51, 2, 2))
+    xy[:, 0, 0] = 0.3 * t  # episode 0 walks +x at 0.3 m/s
+    xy[:, 1, 1] = -0.1 * t  # episode 1 walks -y at 0.1 m/s
+    speed = metrics.speed_along(xy, np.array([0.0, -math.pi / 2]), DT)
+    np.testing.assert_allclose(speed, [0.3, 0.1], atol=1e-12)
+    vel = np.tile([[0.3, 0.0], [0.0, -0.1]], (50, 1, 1))
+    np.testing.assert_allclose(
+        metrics.tracking_error(vel, np.array([[0.25, 0.0], [0.0, -0.1]])), [0.05, 0.0]
+    )
+    z = np.stack([0.2 + 0.01 * np.sin(t), np.full(51, 0.2)], axis=1)
+    np.testing.assert_allclose(metrics.height_std(z), [np.std(0.01 * np.sin(t)), 0.0], atol=1e-15)
+    with pytest.raises(ValueError, match="time-major"):
+        metrics.height_std(np.zeros(5))
+
+
+def test_strike_stats_counts_known_events():
+    # One episode, two legs, 20 steps. Leg 0 swings 0..9 and touches down at step 6; the
+    # detector fires at step 8 (latency 2 steps). Leg 1 swings 0..9, the detector fires at step
+    # 3 with the foot in the air (a midair stop) and the touchdown at 7 is never detected.
+    T = 20
+    contact = np.zeros((T, 1, 2), bool)
+    detected = np.zeros((T, 1, 2), bool)
+    swinging = np.zeros((T, 1, 2), bool)
+    swinging[:10] = True
+    contact[6:, 0, 0] = True
+    detected[8:10, 0, 0] = True
+    contact[7:, 0, 1] = True
+    detected[3:5, 0, 1] = True
+    s = metrics.strike_stats(detected, contact, swinging, DT, window=5)
+    assert s.detections[0] == 2 and s.touchdowns[0] == 2
+    assert s.precision[0] == pytest.approx(0.5)
+    assert s.recall[0] == pytest.approx(0.5)
+    assert s.latency[0] == pytest.approx(2 * DT)
+    assert s.midair_stops[0] == pytest.approx(1 / (T * DT))
+    # A touchdown of a support leg is not a strike to detect.
+    s2 = metrics.strike_stats(detected, contact, np.zeros_like(swinging), DT)
+    assert s2.touchdowns[0] == 0 and math.isnan(s2.recall[0])
+    with pytest.raises(ValueError, match="same"):
+        metrics.strike_stats(detected, contact[:5], swinging, DT)
+
+
+def test_detection_after_the_window_or_after_liftoff_is_missed():
+    T = 30
+    contact = np.zeros((T, 1, 1), bool)
+    contact[5:12, 0, 0] = True  # touches at 5, lifts at 12
+    swinging = np.ones((T, 1, 1), bool)
+    late = np.zeros((T, 1, 1), bool)
+    late[14, 0, 0] = True
+    s = metrics.strike_stats(late, contact, swinging, DT, window=20)
+    assert s.recall[0] == 0.0 and s.precision[0] == 0.0
+
+
+def test_lifts_effort_slip_falls():
+    z = np.full((40, 1), 0.2)
+    z[10:13] = 0.21
+    z[30:32] = 0.208
+    assert metrics.body_lifts(z, 0.005)[0] == 2
+    tsq = np.full((50, 2), 3.0)
+    np.testing.assert_allclose(metrics.torque_effort(tsq, DT), [3.0, 3.0])
+    feet = np.zeros((11, 1, 2, 2))
+    feet[:, 0, 0, 0] = 0.01 * np.arange(11)  # leg 0 slides 0.5 m/s in contact
+    contact = np.ones((11, 1, 2), bool)
+    np.testing.assert_allclose(metrics.foot_slip(feet, contact, DT), [0.25])
+    fell = np.zeros((10, 3), bool)
+    fell[7, 1] = True
+    np.testing.assert_array_equal(metrics.falls(fell), [0.0, 1.0, 0.0])
