@@ -616,13 +616,19 @@ def mass_budget(options: ModelOptions | None = None, /, **overrides: Any) -> dic
     }
 
 
-def home_torso_height() -> float:
-    """Torso (R0) height above flat ground with ``q = 0`` and the feet just touching [m].
+def _home_leg_angles() -> np.ndarray:
+    """``spec.HOME_JOINT_ANGLES`` as (6, 4) [rad], leg-major."""
+    return np.asarray(spec.HOME_JOINT_ANGLES, float).reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
 
-    The kinematic foottip E is the centre of the foot sphere, so the sole lies one
-    ``spec.FOOTTIP_RADIUS`` below it: ``-leg_dkt(0)_z + FOOTTIP_RADIUS`` (all legs agree).
+
+def home_torso_height() -> float:
+    """Torso (R0) height above flat ground in the home pose, the feet just touching [m].
+
+    The home pose is ``spec.HOME_JOINT_ANGLES`` (every joint at 0). The kinematic foottip E is
+    the centre of the foot sphere, so the sole lies one ``spec.FOOTTIP_RADIUS`` below it:
+    ``-leg_dkt(home)_z + FOOTTIP_RADIUS``.
     """
-    feet = kinematics_np.body_dkt(np.zeros((spec.NUM_LEGS, spec.JOINTS_PER_LEG)))
+    feet = kinematics_np.body_dkt(_home_leg_angles())
     return float(-np.mean(feet[:, 2]) + spec.FOOTTIP_RADIUS)
 
 
@@ -1088,12 +1094,11 @@ def _add_keyframes(s: mujoco.MjSpec, opts: ModelOptions) -> None:
         normal = rot.reshape(3, 3)[:, 2]
     else:
         quat, normal = np.array([1.0, 0.0, 0.0, 0.0]), _UP
-    poses = {KEY_HOME: (home_torso_height(), np.zeros(spec.JOINTS_PER_LEG))}
+    poses = {KEY_HOME: (home_torso_height(), np.asarray(spec.HOME_JOINT_ANGLES, float))}
     q_sit = sit_joint_angles(opts)
     if q_sit is not None:
-        poses[KEY_SIT] = (opts.resolved_torso_half_height, q_sit)
-    for name, (height, q_leg) in poses.items():
-        q = np.tile(q_leg, spec.NUM_LEGS)
+        poses[KEY_SIT] = (opts.resolved_torso_half_height, np.tile(q_sit, spec.NUM_LEGS))
+    for name, (height, q) in poses.items():
         ctrl = q if opts.actuator == "position" else np.zeros_like(q)
         s.add_key(name=name, qpos=np.concatenate([height * normal, quat, q]), ctrl=ctrl)
 

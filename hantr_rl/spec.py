@@ -178,6 +178,11 @@ JOINT_LOWER_CABLE_SAFE: Final = np.maximum(
 JOINT_UPPER_CABLE_SAFE: Final = np.minimum(JOINT_UPPER, [COXA_CABLE_LIMIT, np.inf, np.inf, np.inf])
 """Table 4 upper limits with the Coxa cable limit applied [rad]."""
 
+HOME_JOINT_ANGLES: Final = np.zeros(NUM_JOINTS)
+"""The home pose, (24,) [rad] in servo ID order: every joint at 0 (tick 512), the MJCF ``home``
+keyframe, the offset of joint actions and the pose the runtime stands up to."""
+HOME_JOINT_ANGLES.setflags(write=False)
+
 KINEMATICS_EPS: Final = 1e-5
 """Relative epsilon for floating-point comparisons in the kinematics (thesis 3.2.2)."""
 
@@ -294,6 +299,12 @@ THESIS_SLOPE_3DOF: Final = (37.2 * _DEG, 8.4)
 """Slope balancing, 3 DoF (q0 = 0): mean sustainable angle [rad], Femur-Tibia error [ticks]."""
 SLOPE_HEXAGON: Final = (150.0 * _MM, 150.0 * _MM)
 """Supporting hexagon of the slope experiment: radius r and height h [m]."""
+THESIS_ADAPTIVE_HEIGHT_VARIANCE_RATIO: Final = 0.5
+"""Adaptive / non-adaptive torso height variance in the walk the thesis shows (Fig. 16, 4.2.2:
+"adaptive walk halved robot height variance"; one chosen case of 7 adaptive and 6 non-adaptive
+walks, results depended strongly on the initial pose) [-]."""
+SLOPE_CONTROL_PERIOD: Final = 0.048
+"""Period of the slope-balancing loop [s]: new leg positions every 48 ms (20.8 Hz, thesis 4.3.3)."""
 WORKSPACE_PIVOT_X: Final = 105.0 * _MM
 """x of the pivot P = [105 mm, 0, z] of the workspace frontier search (eq. 20) [m]."""
 WORKSPACE_STEP: Final = 30.0 * _MM

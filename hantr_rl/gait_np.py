@@ -1,0 +1,108 @@
+"""numpy twin of :mod:`hantr_rl.gait` for the robot's runtime: same names, same results.
+
+It imports no jax (a test checks), so the thesis's tripod gait runs on the robot's ARM computer
+with numpy alone. One call of :func:`step` is one control period for one robot (24 servos);
+floats are float64. The gait is described in :mod:`hantr_rl._gait_core`.
+
+    params = GaitParams(direction=math.radians(90), control_period=spec.CONTROL_PERIOD)
+    state = gait_np.init_state(params)
+    state, q_goal, info = gait_np.step(params, state, present_ticks, goal_ticks)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hantr_rl import _gait_core as _core
+from hantr_rl._gait_core import (
+    DESCEND,
+    JOINED,
+    MODES,
+    RISE,
+    SEGMENT_NAMES,
+    SUPPORT,
+    TRAVEL,
+    GaitArrays,
+    GaitParams,
+    GaitState,
+    table6_threshold,
+)
+
+__all__ = [
+    "DESCEND",
+    "JOINED",
+    "MODES",
+    "RISE",
+    "SEGMENT_NAMES",
+    "SUPPORT",
+    "TRAVEL",
+    "GaitArrays",
+    "GaitParams",
+    "GaitState",
+    "arrays",
+    "init_state",
+    "leg_errors",
+    "step",
+    "table6_threshold",
+    "target_heights",
+]
+
+
+def arrays(params: GaitParams | GaitArrays) -> GaitArrays:
+    """:class:`GaitArrays` of ``params`` as float64 numpy arrays."""
+    if isinstance(params, GaitArrays):
+        return params
+    if not isinstance(params, GaitParams):
+        raise TypeError(f"params must be GaitParams or GaitArrays, got {type(params).__name__}")
+    return _core.to_arrays(np, params, np.float64)
+
+
+def init_state(params: GaitParams | GaitArrays) -> GaitState:
+    """The gait's state before the first period: feet on the nominal footprints (Table 7)."""
+    with np.errstate(all="ignore"):  # masked-out IKT lanes may compute inf before replacement
+        return _core.init_state(np, arrays(params))
+
+
+def step(
+    params: GaitParams | GaitArrays,
+    state: GaitState,
+    present_ticks: np.ndarray,
+    goal_ticks: np.ndarray,
+    threshold_ticks: np.ndarray | None = None,
+) -> tuple[GaitState, np.ndarray, dict[str, Any]]:
+    """One control period of the seamless tripod gait.
+
+    Args:
+        params: gait parameters (convert once with :func:`arrays` in a loop, to save time).
+        state: the state after the previous period.
+        present_ticks: present positions read from the 24 servos [ticks], (24,), servo ID order.
+        goal_ticks: the goals written in the previous period [ticks], (24,).
+        threshold_ticks: optional per-leg strike thresholds (6,) [ticks] for this period (an
+            adaptive model such as :class:`hantr_rl.thresholds.ThresholdModel`); ``None``
+            uses ``params``' fixed threshold.
+
+    Returns:
+        ``(state, q_goal, info)`` as :func:`hantr_rl.gait.step`: joint goals [rad] (24,).
+    """
+    present = np.asarray(present_ticks, dtype=np.float64)
+    goal = np.asarray(goal_ticks, dtype=np.float64)
+    for name, a in (("present_ticks", present), ("goal_ticks", goal)):
+        if a.shape != (_core.spec.NUM_JOINTS,):
+            raise ValueError(f"{name} must have shape (24,), got {a.shape}")
+    with np.errstate(all="ignore"):
+        return _core.step(np, arrays(params), state, present, goal, threshold_ticks)
+
+
+def target_heights(params: GaitParams | GaitArrays, state: GaitState) -> Any:
+    """Foot targets of ``state`` above the nominal support plane [m], (..., 6).
+
+    The swing phase the next :func:`step` sees (a :mod:`hantr_rl.thresholds` feature).
+    """
+    return _core.target_heights(arrays(params), state)
+
+
+def leg_errors(present_ticks: np.ndarray, goal_ticks: np.ndarray) -> np.ndarray:
+    """Mean absolute regulating error of each leg [ticks]: (..., 24) -> (..., 6)."""
+    return _core.leg_errors(np, present_ticks, goal_ticks, np.float64)
