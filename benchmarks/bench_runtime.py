@@ -1,0 +1,154 @@
+"""The runtime's own compute per control cycle on this CPU, bus excluded.
+
+    python benchmarks/bench_runtime.py [--cycles 2000] [--hidden 256,128,128]
+
+What one cycle costs between reading the servos and writing the goals:
+
+* ``policy (joint)``: observation from a reading, the numpy MLP (default 256-128-128, ELU, the
+  size rsl_rl trains), action to joint goals, safety filter, goal ticks, safety monitor;
+* ``policy (foottip)``: the same with the foottip action mode (adds the numpy IKT of six legs);
+* ``tripod gait``: the thesis's gait (:mod:`hantr_rl.gait_np`, its IKT included), filter,
+  ticks, monitor;
+* ``safety only``: filter, goal ticks and monitor.
+
+Prints the median and 99th percentile per cycle in microseconds; the target is <= 1 ms. The
+bundle is a random network written to a temporary directory with numpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from deploy.bundle import PolicyController, load_bundle
+from deploy.runtime import ControlInput, Reading, TripodGaitController
+from deploy.safety import SafetyFilter, SafetyMonitor
+from hantr_rl import spec
+
+TARGET_S = 1e-3
+N = spec.NUM_JOINTS
+
+
+def _contract(mode: str, obs_segments: list[dict], action_size: int) -> dict:
+    size = sum(s["size"] for s in obs_segments)
+    return {
+        "format": "hantr-bundle",
+        "format_version": 1,
+        "versions": {},
+        "control_period": 0.02,
+        "servo_ids": list(spec.SERVO_IDS),
+        "default_pose": [0.0] * N,
+        "joint_lower": list(np.tile(spec.JOINT_LOWER_CABLE_SAFE, spec.NUM_LEGS)),
+        "joint_upper": list(np.tile(spec.JOINT_UPPER_CABLE_SAFE, spec.NUM_LEGS)),
+        "observation": {"size": size, "segments": obs_segments},
+        "action": {"mode": mode, "size": action_size, "scale": 0.05, "clip": [-1.0, 1.0]},
+        "command": {"max_speed": 0.35, "max_yaw_rate": 0.5},
+        "gait_phase": {"frequency": 1.5},
+        "threshold_model": None,
+        "policy": {"onnx": "policy.onnx", "numpy": "policy.npz"},
+    }
+
+
+def make_bundle(root: Path, mode: str, hidden: tuple[int, ...]) -> Path:
+    """A bundle with a random MLP; returns its directory."""
+    action_size = 3 * spec.NUM_LEGS if mode == "foottip" else N
+    # The environment's segments without the IMU; the scales do not change the timing, so they
+    # are 1 here rather than a second copy of the environment's.
+    sizes = {
+        "joint_ticks": N,
+        "regulating_error": N,
+        "last_action": action_size,
+        "command": 3,
+        "gait_phase": 2,
+    }
+    segments = [{"name": k, "size": v, "scale": 1.0, "description": ""} for k, v in sizes.items()]
+    contract = _contract(mode, segments, action_size)
+    rng = np.random.default_rng(0)
+    sizes = (contract["observation"]["size"], *hidden, action_size)
+    arrays = {
+        "obs_mean": np.zeros(sizes[0]),
+        "obs_std": np.ones(sizes[0]),
+        "activation": np.array("elu"),
+    }
+    for k in range(len(sizes) - 1):
+        arrays[f"W{k}"] = rng.normal(0, 0.3 / math.sqrt(sizes[k]), (sizes[k], sizes[k + 1]))
+        arrays[f"b{k}"] = np.zeros(sizes[k + 1])
+    d = root / mode
+    d.mkdir()
+    np.savez(d / "policy.npz", **arrays)
+    (d / "contract.json").write_text(json.dumps(contract))
+    return d
+
+
+def _reading(rng: np.random.Generator) -> Reading:
+    return Reading(
+        t=time.monotonic(),
+        present_ticks=rng.integers(480, 544, N),
+        velocity=np.zeros(N),
+        load=np.zeros(N),
+        temperature=np.full(N, 40.0),
+        voltage=np.full(N, 11.8),
+        fresh=np.ones(N, bool),
+        age=np.zeros(N),
+        allowance=np.zeros(N),
+    )
+
+
+def time_cycles(controller: Callable[[ControlInput], np.ndarray] | None, cycles: int) -> np.ndarray:
+    """Per-cycle seconds of controller + safety filter + ticks + monitor."""
+    rng = np.random.default_rng(1)
+    filt = SafetyFilter(period=0.02)
+    filt.reset(np.zeros(N))
+    monitor = SafetyMonitor()
+    readings = [_reading(rng) for _ in range(64)]
+    out = np.empty(cycles)
+    for k in range(cycles):
+        r = readings[k % len(readings)]
+        t0 = time.perf_counter()
+        inp = ControlInput(r.t, 0.02, r, filt.goal_ticks(), np.array([0.2, 0.0, 0.0]))
+        verdict = monitor.assess(r.staleness, r.temperature, r.voltage)
+        goal = controller(inp) if controller is not None else filt.last
+        filt.filter(goal)
+        filt.goal_ticks()
+        out[k] = time.perf_counter() - t0
+        del verdict
+    return out
+
+
+def main() -> None:
+    """Print the per-cycle figures."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cycles", type=int, default=2000)
+    ap.add_argument("--hidden", default="256,128,128", help="hidden layer sizes")
+    args = ap.parse_args()
+    hidden = tuple(int(h) for h in args.hidden.split(","))
+    with tempfile.TemporaryDirectory() as tmp:
+        cases: dict[str, Callable[[ControlInput], np.ndarray] | None] = {}
+        for mode in ("joint", "foottip"):
+            ctrl = PolicyController(
+                load_bundle(make_bundle(Path(tmp), mode, hidden), backend="numpy")
+            )
+            ctrl.reset(np.zeros(N))
+            cases[f"policy ({mode}, numpy {args.hidden})"] = ctrl.act
+        gait = TripodGaitController()
+        gait.reset(np.zeros(N))
+        cases["tripod gait (gait_np)"] = gait.act
+        cases["safety only"] = None
+        print(f"runtime compute per cycle, {args.cycles} cycles, target <= {TARGET_S * 1e6:.0f} us")
+        for name, ctrl in cases.items():
+            time_cycles(ctrl, min(200, args.cycles))  # warm up
+            t = time_cycles(ctrl, args.cycles)
+            med, p99 = np.median(t) * 1e6, np.percentile(t, 99) * 1e6
+            flag = "ok" if med <= TARGET_S * 1e6 else "OVER"
+            print(f"  {name:40s} median {med:7.1f} us   p99 {p99:7.1f} us   {flag}")
+
+
+if __name__ == "__main__":
+    main()

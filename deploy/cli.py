@@ -1,0 +1,202 @@
+"""``hantr-deploy``: run a gait or an exported policy on HAntR (or on a virtual bus).
+
+Examples::
+
+    hantr-deploy --port /dev/ttyUSB0 --gait tripod --duration 30 --log run.csv
+    hantr-deploy --port /dev/ttyUSB0 --policy runs/flat/bundle --command 0.2,0,0
+    hantr-deploy --port /dev/ttyUSB0 --pose sit
+    hantr-deploy --port /dev/pts/5 --gait tripod --dry-run      # reads, prints, no torque
+
+Ctrl-C (or SIGTERM) ends the run in order: the robot sits down and its torque goes off; a
+second Ctrl-C skips the sit ramp. Exit status: 0 after a normal or interrupted run, 1 after a
+safety stop, 2 for bad arguments or a start-up failure (the message says what to fix).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from . import protocol as p
+from .bus import Bus, BusError
+from .runtime import (
+    DEFAULT_RATE_HZ,
+    Controller,
+    CsvLog,
+    HoldPose,
+    Runtime,
+    RuntimeConfig,
+    StartupError,
+    TripodGaitController,
+    home_pose,
+    sit_pose,
+    stop_on_signals,
+)
+from .safety import SafetyLimits
+
+EXIT_OK, EXIT_SAFETY, EXIT_USAGE = 0, 1, 2
+
+
+def _command(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(
+            f"expected vx,vy,yaw (m/s, m/s, rad/s) such as 0.2,0,0; got {text!r}"
+        )
+    return values  # type: ignore[return-value]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI's argument parser."""
+    ap = argparse.ArgumentParser(
+        prog="hantr-deploy",
+        description="Run the tripod gait, an exported policy or a fixed pose on HAntR's 24"
+        " AX-12A servos, behind a safety filter (joint limits with the Coxa cable limit, rate"
+        " limits, watchdog, temperature and voltage checks).",
+    )
+    ap.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyUSB0 or a pty")
+    what = ap.add_mutually_exclusive_group(required=True)
+    what.add_argument("--gait", choices=("tripod",), help="the thesis's fixed-threshold gait")
+    what.add_argument("--policy", type=Path, help="directory of an exported policy bundle")
+    what.add_argument("--pose", choices=("sit", "home"), help="go to a pose and hold it")
+    ap.add_argument("--dry-run", action="store_true", help="no torque: read and print goals")
+    ap.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help=f"control rate [Hz] (default {DEFAULT_RATE_HZ:g}, or the bundle's period)",
+    )
+    ap.add_argument(
+        "--duration", type=float, default=None, help="run time [s] (default: until Ctrl-C)"
+    )
+    ap.add_argument("--log", type=Path, default=None, help="CSV log file")
+    ap.add_argument("--baud", type=int, default=p.DEFAULT_BAUD, help="bus speed [bit/s]")
+    ap.add_argument(
+        "--command",
+        type=_command,
+        default=(0.0, 0.0, 0.0),
+        help="policy velocity command vx,vy,yaw [m/s, m/s, rad/s]",
+    )
+    ap.add_argument(
+        "--direction", type=float, default=0.0, help="tripod gait direction of travel [deg]"
+    )
+    ap.add_argument("--no-bulk-read", action="store_true", help="never use BULK_READ")
+    ap.add_argument(
+        "--usb-latency-ms",
+        type=float,
+        default=p.DEFAULT_USB_LATENCY * 1e3,
+        help="adapter turnaround [ms] for the bus deadlines (FTDI: set its latency timer to 1)",
+    )
+    ap.add_argument(
+        "--backend", choices=("auto", "onnx", "numpy"), default="auto", help="policy evaluator"
+    )
+    ap.add_argument("-v", "--verbose", action="store_true", help="log bus details")
+    return ap
+
+
+def _controller(args: argparse.Namespace, rate: float | None) -> tuple[Controller, float]:
+    """The controller the arguments ask for and the rate [Hz] to run it at."""
+    if args.policy is not None:
+        from .bundle import PolicyController, load_bundle
+
+        bundle = load_bundle(args.policy, backend=args.backend)
+        period = bundle.contract.control_period
+        if rate is not None and not math.isclose(1.0 / rate, period, rel_tol=1e-6):
+            raise ValueError(
+                f"the policy was trained at {1.0 / period:g} Hz; --rate {rate:g} would change"
+                " its dynamics: drop --rate or re-export"
+            )
+        return PolicyController(bundle), 1.0 / period
+    rate = DEFAULT_RATE_HZ if rate is None else rate
+    if args.gait == "tripod":
+        from hantr_rl import gait_np
+
+        params = gait_np.GaitParams(
+            direction=math.radians(args.direction), control_period=1.0 / rate
+        )
+        return TripodGaitController(params), rate
+    pose = sit_pose() if args.pose == "sit" else home_pose()
+    return HoldPose(pose, name=f"pose_{args.pose}"), rate
+
+
+def _limits(controller: Controller) -> SafetyLimits:
+    """Default limits, narrowed to a policy's own joint range where it is narrower."""
+    limits = SafetyLimits()
+    contract = getattr(controller, "contract", None)
+    if contract is None:
+        return limits
+    inverse = np.argsort(np.asarray(contract.servo_ids))
+    return dataclasses.replace(
+        limits,
+        lower=np.maximum(limits.lower, contract.joint_lower[inverse]),
+        upper=np.minimum(limits.upper, contract.joint_upper[inverse]),
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``hantr-deploy``; return the exit status."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING)
+    if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
+        ap.error(f"--rate must be a positive number of Hz, got {args.rate}")
+    if args.duration is not None and not args.duration > 0:
+        ap.error(f"--duration must be positive [s], got {args.duration}")
+    try:
+        controller, rate = _controller(args, args.rate)
+        config = RuntimeConfig(
+            rate=rate,
+            limits=_limits(controller),
+            command=args.command,
+            dry_run=args.dry_run,
+            use_bulk_read=False if args.no_bulk_read else None,
+        )
+    except (ValueError, ImportError) as exc:
+        print(f"hantr-deploy: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        bus = Bus.open(args.port, args.baud, usb_latency=args.usb_latency_ms * 1e-3)
+    except (OSError, ValueError) as exc:  # serial.SerialException is an OSError
+        print(
+            f"hantr-deploy: error: cannot open {args.port} ({exc}); check the device path, that"
+            " the adapter is plugged in and that you may use it (group dialout)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    log = CsvLog(args.log) if args.log else None
+    runtime = Runtime(bus, controller, config, log=log, out=lambda s: print(s, flush=True))
+    try:
+        with stop_on_signals(runtime):
+            summary = runtime.run(args.duration)
+    except StartupError as exc:
+        print(f"hantr-deploy: start-up failed: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except BusError as exc:
+        print(f"hantr-deploy: bus error: {exc}", file=sys.stderr)
+        return EXIT_SAFETY
+    finally:
+        if log is not None:
+            log.close()
+        bus.close()
+    print(
+        f"hantr-deploy: {summary.stop_reason}; {summary.cycles} cycles, {summary.overruns}"
+        f" overruns, {summary.holds} holds, {summary.read_failures} failed reads,"
+        f" longest cycle {summary.max_cycle_s * 1e3:.1f} ms, mean compute"
+        f" {summary.mean_compute_s * 1e3:.2f} ms, bulk read {'on' if summary.bulk_read else 'off'}",
+        flush=True,
+    )
+    return EXIT_SAFETY if summary.stop_reason.startswith("safety stop") else EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,325 @@
+"""Safety layer of the robot runtime: every goal that leaves the runtime passes through here.
+
+:class:`SafetyFilter` is the one gate between a controller (policy, gait, pose ramp) and the
+bus. Whatever it is given (NaN, inf, values far outside the joint range, wrong dtype), its
+output is finite, inside the joint limits and within a per-joint rate limit of the previous
+output; :meth:`SafetyFilter.goal_ticks` converts that to AX-12A ticks that are themselves inside
+the limits (rounding toward the inside, never across a limit). The default limits are thesis
+Table 4 with the Coxa cable limit of +-90 deg (thesis 4.1), from :mod:`hantr_rl.spec`.
+
+:class:`SafetyMonitor` decides, once per control cycle, whether the runtime may run its
+controller, must hold the last safe goal, or must stop (ramp to the sit pose, torque off):
+
+* watchdog: a servo whose feedback is older than ``hold_after`` makes the runtime hold; older
+  than ``stop_after`` (persistent bus errors, a servo gone) it stops;
+* temperature: at ``temperature_warn`` a warning names the servos, at ``temperature_stop`` (below
+  the AX-12A's own shutdown at ``spec.AX12_TEMPERATURE_LIMIT``) it stops;
+* voltage: below ``voltage_min`` or above ``voltage_max`` it stops.
+
+numpy and :mod:`hantr_rl.spec` only: this runs on the robot.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from hantr_rl import spec
+
+TEMPERATURE_WARN_MARGIN: Final = 10.0
+"""Warn this far below the servo's temperature limit [deg C]."""
+TEMPERATURE_STOP_MARGIN: Final = 5.0
+"""Stop this far below the servo's temperature limit, before the firmware cuts torque [deg C]."""
+LITHIUM_CELL_MAX_VOLTAGE: Final = 4.2
+"""A fully charged lithium-ion or lithium-polymer cell [V]."""
+PACK_CELLS: Final = 3
+"""Cells in series in HAntR's battery (11.1 V nominal, thesis 4.3.1)."""
+DEFAULT_HOLD_AFTER: Final = 0.25
+"""Feedback older than this makes the runtime hold its last safe goal [s]."""
+DEFAULT_STOP_AFTER: Final = 1.0
+"""Feedback older than this makes the runtime stop: sit, torque off [s]."""
+_TICK_EPS: Final = 1e-9  # relative slack so a limit exactly on a tick keeps that tick
+
+
+def _per_joint(values: np.ndarray | Sequence[float] | float, name: str) -> np.ndarray:
+    """Broadcast per-joint (4,), per-servo (24,) or scalar values to (24,) float."""
+    a = np.asarray(values, dtype=float)
+    if a.ndim == 0:
+        return np.full(spec.NUM_JOINTS, float(a))
+    if a.shape == (spec.JOINTS_PER_LEG,):
+        return np.tile(a, spec.NUM_LEGS)
+    if a.shape == (spec.NUM_JOINTS,):
+        return a.copy()
+    raise ValueError(
+        f"{name} must be a scalar, {spec.JOINTS_PER_LEG} per-joint or {spec.NUM_JOINTS}"
+        f" per-servo values, got shape {a.shape}"
+    )
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits the runtime never crosses; all arrays (24,) in servo ID order, SI units.
+
+    Attributes:
+        lower: lowest goal per servo [rad]; default Table 4 with the Coxa cable limit.
+        upper: highest goal per servo [rad].
+        max_rate: largest goal change per second per servo [rad/s]; default the AX-12A's
+            no-load speed, so no goal runs ahead of what the servo can follow.
+        temperature_warn: warn at or above this temperature [deg C].
+        temperature_stop: stop at or above this temperature [deg C].
+        voltage_min: stop below this supply voltage [V] (the AX-12A's rated minimum).
+        voltage_max: stop above this supply voltage [V] (a charged 3-cell pack).
+        hold_after: feedback age that makes the runtime hold [s].
+        stop_after: feedback age that makes the runtime stop [s].
+    """
+
+    lower: np.ndarray = field(default_factory=lambda: _per_joint(spec.JOINT_LOWER_CABLE_SAFE, ""))
+    upper: np.ndarray = field(default_factory=lambda: _per_joint(spec.JOINT_UPPER_CABLE_SAFE, ""))
+    max_rate: np.ndarray = field(default_factory=lambda: _per_joint(spec.AX12_NO_LOAD_SPEED, ""))
+    temperature_warn: float = spec.AX12_TEMPERATURE_LIMIT - TEMPERATURE_WARN_MARGIN
+    temperature_stop: float = spec.AX12_TEMPERATURE_LIMIT - TEMPERATURE_STOP_MARGIN
+    voltage_min: float = spec.AX12_VOLTAGE_MIN
+    voltage_max: float = PACK_CELLS * LITHIUM_CELL_MAX_VOLTAGE
+    hold_after: float = DEFAULT_HOLD_AFTER
+    stop_after: float = DEFAULT_STOP_AFTER
+
+    def __post_init__(self) -> None:
+        """Broadcast and validate; raise ValueError saying what to fix."""
+        lower = _per_joint(self.lower, "lower")
+        upper = _per_joint(self.upper, "upper")
+        rate = _per_joint(self.max_rate, "max_rate")
+        table_lo = _per_joint(spec.JOINT_LOWER, "")
+        table_hi = _per_joint(spec.JOINT_UPPER, "")
+        if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))):
+            raise ValueError("joint limits must be finite")
+        if np.any(lower > upper):
+            bad = np.flatnonzero(lower > upper).tolist()
+            raise ValueError(f"lower limit above upper limit for servos {bad}")
+        if np.any(lower < table_lo - spec.KINEMATICS_EPS) or np.any(
+            upper > table_hi + spec.KINEMATICS_EPS
+        ):
+            raise ValueError("joint limits must lie inside thesis Table 4 (spec.JOINT_LOWER/UPPER)")
+        if np.any(~np.isfinite(rate)) or np.any(rate <= 0):
+            raise ValueError("max_rate must be positive and finite [rad/s]")
+        if not self.temperature_warn <= self.temperature_stop <= spec.AX12_TEMPERATURE_LIMIT:
+            raise ValueError(
+                "need temperature_warn <= temperature_stop <= the AX-12A limit"
+                f" {spec.AX12_TEMPERATURE_LIMIT} C, got {self.temperature_warn},"
+                f" {self.temperature_stop}"
+            )
+        if not 0 < self.voltage_min < self.voltage_max:
+            raise ValueError(
+                f"need 0 < voltage_min < voltage_max, got {self.voltage_min}, {self.voltage_max}"
+            )
+        if not 0 < self.hold_after <= self.stop_after:
+            raise ValueError(
+                f"need 0 < hold_after <= stop_after, got {self.hold_after}, {self.stop_after}"
+            )
+        for name, value in (("lower", lower), ("upper", upper), ("max_rate", rate)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def lower_ticks(self) -> np.ndarray:
+        """Lowest goal tick inside ``lower`` per servo, (24,) int64."""
+        t = np.ceil(self.lower / spec.AX12_RAD_PER_TICK - _TICK_EPS) + spec.AX12_CENTER_TICK
+        return np.clip(t, 0, spec.AX12_TICKS - 1).astype(np.int64)
+
+    @property
+    def upper_ticks(self) -> np.ndarray:
+        """Highest goal tick inside ``upper`` per servo, (24,) int64."""
+        t = np.floor(self.upper / spec.AX12_RAD_PER_TICK + _TICK_EPS) + spec.AX12_CENTER_TICK
+        return np.clip(t, 0, spec.AX12_TICKS - 1).astype(np.int64)
+
+    def clip(self, q: np.ndarray) -> np.ndarray:
+        """``q`` (24,) [rad] with non-finite entries set to the range's middle, clipped."""
+        q = np.asarray(q, dtype=float)
+        q = np.where(np.isfinite(q), q, 0.5 * (self.lower + self.upper))
+        return np.clip(q, self.lower, self.upper)
+
+
+class SafetyFilter:
+    """The single gate every goal passes: finite, inside the limits, rate-limited.
+
+    Call :meth:`reset` with the present joint angles before the first :meth:`filter`; until
+    then the filter refuses to produce goals.
+
+    Args:
+        limits: the limits to enforce.
+        period: the control period [s]; each call moves a goal at most ``max_rate * period``.
+    """
+
+    def __init__(self, limits: SafetyLimits | None = None, period: float = 0.02) -> None:
+        if not (math.isfinite(period) and period > 0):
+            raise ValueError(f"period must be positive [s], got {period}")
+        self.limits = limits or SafetyLimits()
+        self.period = period
+        self._step = self.limits.max_rate * period
+        self._last: np.ndarray | None = None
+        self.clipped = 0
+        """Goal entries changed by the filter so far (non-finite, out of range, too fast)."""
+
+    @property
+    def last(self) -> np.ndarray:
+        """The last safe goal (24,) [rad]; raises before :meth:`reset`."""
+        if self._last is None:
+            raise RuntimeError("SafetyFilter.reset(present_q) must be called before use")
+        return self._last.copy()
+
+    def reset(self, present_q: np.ndarray) -> np.ndarray:
+        """Start from the present joint angles (24,) [rad], clipped into the limits."""
+        q = np.asarray(present_q, dtype=float)
+        if q.shape != (spec.NUM_JOINTS,):
+            raise ValueError(f"present_q must have shape ({spec.NUM_JOINTS},), got {q.shape}")
+        self._last = self.limits.clip(q)
+        return self._last.copy()
+
+    def filter(self, goal: np.ndarray | Sequence[float]) -> np.ndarray:
+        """Safe goal (24,) [rad] nearest to ``goal`` (24,) [rad].
+
+        Non-finite entries hold the last safe goal; the rest are clipped to the joint limits,
+        then to ``last +- max_rate * period``. Because the last safe goal lies inside the limits,
+        the second clip keeps the result inside them.
+
+        Raises:
+            ValueError: ``goal`` does not have 24 entries (a controller bug, not a value to
+                repair).
+        """
+        last = self.last
+        try:
+            g = np.asarray(goal, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"goal must be 24 numbers [rad], got {goal!r:.80}") from exc
+        if g.shape != (spec.NUM_JOINTS,):
+            raise ValueError(f"goal must have {spec.NUM_JOINTS} entries [rad], got {g.size}")
+        safe = np.where(np.isfinite(g), g, last)
+        safe = np.clip(safe, self.limits.lower, self.limits.upper)
+        safe = np.clip(safe, last - self._step, last + self._step)
+        # Belt and braces: the clip above cannot leave the limits while last is inside them,
+        # but a last set by hand (tests, a changed limit) must not open a hole.
+        safe = np.clip(safe, self.limits.lower, self.limits.upper)
+        with np.errstate(invalid="ignore"):
+            self.clipped += int(np.count_nonzero(~(safe == g)))
+        self._last = safe
+        return safe.copy()
+
+    def goal_ticks(self, q: np.ndarray | None = None) -> np.ndarray:
+        """AX-12A goal ticks (24,) int64 of ``q`` (default: the last safe goal), within limits.
+
+        Rounds to the nearest tick, then clips to the ticks that lie inside the limits, so a
+        limit that falls between two ticks is never crossed by rounding.
+        """
+        q = self.last if q is None else self.limits.clip(q)
+        ticks = spec.rad_to_ticks(q)
+        return np.clip(ticks, self.limits.lower_ticks, self.limits.upper_ticks)
+
+
+class Action(enum.IntEnum):
+    """What the runtime may do this cycle; larger is more severe."""
+
+    RUN = 0
+    HOLD = 1
+    STOP = 2
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """One cycle's verdict.
+
+    Attributes:
+        action: run the controller, hold the last safe goal, or stop.
+        reasons: why (empty when running normally); each names the servos concerned.
+        warnings: conditions worth logging that do not change the action.
+    """
+
+    action: Action
+    reasons: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
+
+
+def _name(servo: int) -> str:
+    leg, joint = spec.leg_joint_of(servo)
+    return f"{servo} (leg {leg} {spec.JOINT_NAMES[joint]})"
+
+
+def describe_servos(ids: Sequence[int] | np.ndarray) -> str:
+    """``"3 (leg 0 tibia), 7 (leg 1 tibia)"`` for servo IDs."""
+    return ", ".join(_name(int(i)) for i in ids)
+
+
+class SafetyMonitor:
+    """Watchdog, temperature and voltage checks, once per control cycle.
+
+    Args:
+        limits: thresholds (temperature, voltage, feedback age).
+    """
+
+    def __init__(self, limits: SafetyLimits | None = None) -> None:
+        self.limits = limits or SafetyLimits()
+
+    def assess(
+        self,
+        feedback_age: np.ndarray,
+        temperature: np.ndarray,
+        voltage: np.ndarray,
+    ) -> Assessment:
+        """Verdict for this cycle.
+
+        Args:
+            feedback_age: time since each servo's last good reading (24,) [s]; inf if never.
+            temperature: last known temperature per servo (24,) [deg C]; NaN if unknown.
+            voltage: last known supply voltage per servo (24,) [V]; NaN if unknown.
+        """
+        lim = self.limits
+        age = np.asarray(feedback_age, dtype=float)
+        temp = np.asarray(temperature, dtype=float)
+        volt = np.asarray(voltage, dtype=float)
+        stop: list[str] = []
+        hold: list[str] = []
+        warn: list[str] = []
+        age = np.where(np.isnan(age), np.inf, age)
+        stale_stop = np.flatnonzero(age > lim.stop_after)
+        stale_hold = np.flatnonzero(age > lim.hold_after)
+        if stale_stop.size:
+            stop.append(
+                f"no feedback for more than {lim.stop_after:.2f} s from servos "
+                f"{describe_servos(stale_stop)}: check cables and power"
+            )
+        elif stale_hold.size:
+            hold.append(
+                f"feedback older than {lim.hold_after:.2f} s from {describe_servos(stale_hold)}"
+            )
+        with np.errstate(invalid="ignore"):
+            hot = np.flatnonzero(temp >= lim.temperature_stop)
+            warm = np.flatnonzero((temp >= lim.temperature_warn) & (temp < lim.temperature_stop))
+            low = np.flatnonzero(volt < lim.voltage_min)
+            high = np.flatnonzero(volt > lim.voltage_max)
+        if hot.size:
+            stop.append(
+                f"temperature at or above {lim.temperature_stop:.0f} C on {describe_servos(hot)}:"
+                " let the servos cool down"
+            )
+        if warm.size:
+            warn.append(
+                f"temperature above {lim.temperature_warn:.0f} C on {describe_servos(warm)}"
+            )
+        if low.size:
+            stop.append(
+                f"supply below {lim.voltage_min:.1f} V at servos {describe_servos(low)}:"
+                " charge the battery"
+            )
+        if high.size:
+            stop.append(
+                f"supply above {lim.voltage_max:.1f} V at servos {describe_servos(high)}:"
+                " check the power supply"
+            )
+        if stop:
+            return Assessment(Action.STOP, tuple(stop + hold), tuple(warn))
+        if hold:
+            return Assessment(Action.HOLD, tuple(hold), tuple(warn))
+        return Assessment(Action.RUN, (), tuple(warn))

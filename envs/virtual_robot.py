@@ -1,0 +1,305 @@
+"""A virtual HAntR on a pseudo-terminal: the virtual servo bus driven by the MuJoCo model.
+
+:class:`MujocoBackend` implements :class:`deploy.virtual_bus.ServoBackend` over the MJCF model
+of :mod:`envs.hantr_model`: goals written on the bus become the goals of the AX-12A torque law
+(:func:`envs.servo.servo_torque`), applied before every physics step; Present Position, Speed,
+Load and Temperature come from the simulation. Time is the wall clock: the bus calls
+:meth:`MujocoBackend.step` with the wall time elapsed before each instruction it serves, and the
+backend integrates that many physics steps (falling behind, and counting it, only when the CPU
+cannot keep up). :class:`deploy.virtual_bus.VirtualBus` does the rest: the control table, the
+instructions, fault injection and the wire time (10 bits a byte at the bus baud, each servo's
+Return Delay Time, the USB adapter latency).
+
+``python -m envs.virtual_robot`` prints the pty's device path as the first line of stdout,
+serves until SIGINT or SIGTERM, then prints the torso's final pose as one JSON line on stderr;
+``--pose-log FILE`` also records the torso pose as CSV while it runs. The fault options are
+those of ``python -m deploy.virtual_bus``.
+
+Lives in ``envs/`` because it imports mujoco; nothing in ``deploy/`` imports it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Final
+
+import mujoco
+import numpy as np
+
+from deploy import protocol as p
+from deploy import virtual_bus as vb
+from envs import hantr_model
+from envs.servo import DEFAULT_SERVO, ServoParams, servo_torque
+from hantr_rl import spec
+
+MAX_LAG: Final = 0.25
+"""Most wall time one :meth:`MujocoBackend.step` simulates [s]; beyond it the simulation falls
+behind (counted in :attr:`MujocoBackend.lag`) rather than stalling the bus for seconds."""
+POSE_LOG_PERIOD: Final = 0.05
+"""Interval of ``--pose-log`` rows, and at which the CLI advances an idle simulation [s]."""
+
+
+class MujocoBackend(vb.ServoBackend):
+    """HAntR's 24 servos as the AX-12A torque law on the MuJoCo model, in real time.
+
+    Args:
+        initial: keyframe to start in: ``"sit"`` (the robot as it is powered on, torso down) or
+            ``"home"``.
+        servo: AX-12A torque-law parameters (its ``voltage`` is also the reported supply).
+        ambient: temperature of a cold servo [deg C].
+        idle_heating: temperature rise of a powered servo holding no load [deg C].
+        load_heating: extra rise at stall torque, proportional to the load [deg C].
+        thermal_time_constant: first-order time constant of the temperature [s].
+        **model_options: :class:`envs.hantr_model.ModelOptions` fields (terrain, payload, ...).
+    """
+
+    def __init__(
+        self,
+        *,
+        initial: str = "sit",
+        servo: ServoParams = DEFAULT_SERVO,
+        ambient: float = 25.0,
+        idle_heating: float = 10.0,
+        load_heating: float = 40.0,
+        thermal_time_constant: float = 600.0,
+        **model_options: Any,
+    ) -> None:
+        if model_options.get("actuator", "motor") != "motor":
+            raise ValueError("the virtual robot needs actuator='motor': it applies the servo law")
+        self.model = hantr_model.make_mj_model(**model_options)
+        self.data = mujoco.MjData(self.model)
+        self.idx = hantr_model.model_indices(self.model)
+        key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, initial)
+        if key < 0:
+            raise ValueError(f"initial must name a keyframe ('sit' or 'home'), got {initial!r}")
+        mujoco.mj_resetDataKeyframe(self.model, self.data, key)
+        mujoco.mj_forward(self.model, self.data)
+        self.servo = servo
+        self.timestep = float(self.model.opt.timestep)
+        q = self.data.qpos[self.idx.qpos_adr].copy()
+        self._target = q.copy()  # the goal written on the bus [rad]
+        self._goal = q.copy()  # the servo's internal goal, slewed at the moving speed [rad]
+        self._speed = np.full(spec.NUM_JOINTS, spec.AX12_NO_LOAD_SPEED)
+        self._torque_on = np.zeros(spec.NUM_JOINTS, dtype=bool)
+        self._tau = np.zeros(spec.NUM_JOINTS)
+        self._temp = np.full(spec.NUM_JOINTS, float(ambient))
+        self.ambient = ambient
+        self.idle_heating = idle_heating
+        self.load_heating = load_heating
+        self.thermal_time_constant = thermal_time_constant
+        self._carry = 0.0
+        self.lag = 0.0
+        """Wall time not simulated because the CPU could not keep up [s]."""
+        self.sim_time = 0.0
+        """Simulated time since construction [s]."""
+        self.max_steps = int(math.ceil(MAX_LAG / self.timestep))
+
+    # -- ServoBackend ------------------------------------------------------------------------------
+    @property
+    def num_servos(self) -> int:
+        """24."""
+        return spec.NUM_JOINTS
+
+    def step(self, dt: float) -> None:
+        """Integrate ``dt`` seconds of wall time in physics steps of the model's timestep."""
+        if dt <= 0:
+            return
+        total = dt + self._carry
+        n = int(total / self.timestep)
+        self._carry = total - n * self.timestep
+        if n > self.max_steps:
+            self.lag += (n - self.max_steps) * self.timestep
+            n = self.max_steps
+        m, d, idx = self.model, self.data, self.idx
+        reach = self._speed * self.timestep
+        stall = self.servo.stall_torque * self.servo.voltage_scale
+        for _ in range(n):
+            self._goal += np.clip(self._target - self._goal, -reach, reach)
+            q = d.qpos[idx.qpos_adr]
+            qd = d.qvel[idx.dof_adr]
+            tau = servo_torque(self._goal, q, qd, self.servo)
+            self._tau = np.where(self._torque_on, tau, 0.0)
+            d.ctrl[idx.actuator_id] = self._tau
+            mujoco.mj_step(m, d)
+        elapsed = n * self.timestep
+        self.sim_time += elapsed
+        load = np.abs(self._tau) / stall
+        target = self.ambient + self._torque_on * (self.idle_heating + self.load_heating * load)
+        self._temp += (target - self._temp) * (
+            1.0 - math.exp(-elapsed / self.thermal_time_constant)
+        )
+
+    def set_goal(self, index: int, position: float, speed: float) -> None:
+        """Goal [rad] at up to ``speed`` [rad/s], as written to Goal Position / Moving Speed."""
+        self._target[index] = position
+        self._speed[index] = speed
+
+    def goal(self, index: int) -> float:
+        """The goal written on the bus [rad]."""
+        return float(self._target[index])
+
+    def set_torque_enable(self, index: int, enabled: bool) -> None:
+        """Motor on (the torque law acts) or off (no torque: the joint is free)."""
+        if enabled and not self._torque_on[index]:
+            # The firmware starts tracking from the goal register, without a slew from afar.
+            self._goal[index] = self._target[index]
+        self._torque_on[index] = enabled
+
+    def torque_enabled(self, index: int) -> bool:
+        """Whether the motor is on."""
+        return bool(self._torque_on[index])
+
+    def present(self, index: int) -> vb.PresentState:
+        """Simulated angle, velocity, load fraction, temperature and supply of servo ``index``."""
+        d, idx = self.data, self.idx
+        stall = self.servo.stall_torque * self.servo.voltage_scale
+        return vb.PresentState(
+            position=float(d.qpos[idx.qpos_adr[index]]),
+            velocity=float(d.qvel[idx.dof_adr[index]]),
+            load=float(np.clip(self._tau[index] / stall, -1.0, 1.0)),
+            temperature=float(self._temp[index]),
+            voltage=float(self.servo.voltage),
+        )
+
+    def set_present_position(self, index: int, position: float) -> None:
+        """Put joint ``index`` at ``position`` [rad] at rest."""
+        self.data.qpos[self.idx.qpos_adr[index]] = position
+        self.data.qvel[self.idx.dof_adr[index]] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
+    # -- for tests -------------------------------------------------------------------------------
+    def torso_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Torso position in the world (3,) [m] and orientation quaternion (w, x, y, z) (4,)."""
+        a = self.idx.free_qpos_adr
+        return self.data.qpos[a : a + 3].copy(), self.data.qpos[a + 3 : a + 7].copy()
+
+    def torso_up(self) -> float:
+        """Vertical component of the torso's z axis: 1 when level, below 0 upside down."""
+        _, q = self.torso_pose()
+        w, x, y, _z = q / np.linalg.norm(q)
+        return float(1.0 - 2.0 * (x * x + y * y))
+
+
+class VirtualRobot:
+    """A :class:`deploy.virtual_bus.VirtualBus` over a :class:`MujocoBackend`.
+
+    Args:
+        backend: the simulated robot; a default :class:`MujocoBackend` if None.
+        **bus_options: :class:`deploy.virtual_bus.VirtualBus` arguments (baud, usb_latency,
+            faults, bulk_read, angle_limits, seed).
+    """
+
+    def __init__(self, backend: MujocoBackend | None = None, **bus_options: Any) -> None:
+        self.backend = backend if backend is not None else MujocoBackend()
+        self.bus = vb.VirtualBus(backend=self.backend, **bus_options)
+
+    def start(self) -> str:
+        """Serve from a thread; return the device path."""
+        return self.bus.start()
+
+    def stop(self) -> None:
+        """Stop serving."""
+        self.bus.stop()
+
+    def __enter__(self) -> VirtualRobot:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def torso_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Torso position (3,) [m] and quaternion (4,), consistent with the bus's last step."""
+        with self.bus.lock:
+            # Any peek advances the simulation to now, as an instruction arriving would.
+            self.bus.peek(spec.SERVO_IDS[0], p.PRESENT_POSITION)
+            return self.backend.torso_pose()
+
+
+def build_parser() -> Any:
+    """The CLI's parser: the virtual bus's options plus the simulation's."""
+    ap = vb.build_parser()
+    ap.prog = "python -m envs.virtual_robot"
+    ap.description = (
+        "Serve a MuJoCo-simulated HAntR (24 AX-12A servos) on a pseudo-terminal; the first line"
+        " of stdout is its device path, the torso's final pose goes to stderr as JSON."
+    )
+    ap.add_argument("--terrain", choices=hantr_model.TERRAINS, default="flat")
+    ap.add_argument("--initial", choices=("sit", "home"), default="sit", help="starting keyframe")
+    ap.add_argument("--pose-log", type=Path, default=None, help="CSV of the torso pose over time")
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the virtual robot until SIGINT or SIGTERM."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        faults = vb.FaultConfig(
+            corrupt_checksum=args.corrupt_p,
+            drop_reply=args.drop_p,
+            late_reply=args.late_p,
+            late_by=args.late_ms * 1e-3,
+            missing_ids=args.missing,
+            overheating_ids=args.overheat,
+            overload_ids=args.overload,
+        )
+    except ValueError as exc:
+        ap.error(str(exc))
+    robot = VirtualRobot(
+        MujocoBackend(initial=args.initial, terrain=args.terrain),
+        bulk_read=not args.no_bulk_read,
+        baud=args.baud,
+        usb_latency=args.usb_latency_ms * 1e-3,
+        faults=faults,
+        angle_limits=args.angle_limits,
+        seed=args.seed,
+    )
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    path = robot.start()
+    print(path, flush=True)
+    log = open(args.pose_log, "w", buffering=1) if args.pose_log else None  # noqa: SIM115
+    t0 = time.monotonic()
+    try:
+        if log is not None:
+            log.write("t,x,y,z,qw,qx,qy,qz\n")
+        while not stop.wait(POSE_LOG_PERIOD):
+            # Reading the pose advances the simulation, so it runs in real time while the bus
+            # is idle too, and lag counts only what a starved CPU could not simulate.
+            pos, quat = robot.torso_pose()
+            if log is not None:
+                log.write(",".join(f"{v:.5f}" for v in (time.monotonic() - t0, *pos, *quat)) + "\n")
+    finally:
+        pos, quat = robot.torso_pose()
+        stats = robot.bus.stats
+        robot.stop()
+        if log is not None:
+            log.close()
+        print(
+            json.dumps(
+                {
+                    "torso_position": [round(float(v), 5) for v in pos],
+                    "torso_quaternion": [round(float(v), 5) for v in quat],
+                    "sim_time": round(robot.backend.sim_time, 3),
+                    "lag": round(robot.backend.lag, 3),
+                    "instructions": stats.instructions,
+                    "replies": stats.replies,
+                }
+            ),
+            file=sys.stderr,
+            flush=True,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
