@@ -1,0 +1,107 @@
+"""Shared report writing for the experiments: Markdown tables and PNG figures, written atomically.
+
+Every file goes to a temporary name in its destination folder first and is then renamed over the
+target (``os.replace``), so a reader never sees half a report and an interrupted run leaves the
+previous report intact. Figures use matplotlib's non-interactive Agg backend.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: no display on the training machines or the robot
+import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen before pyplot loads)
+
+__all__ = [
+    "DEFAULT_OUT_ROOT",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "fmt",
+    "markdown_table",
+    "new_figure",
+    "out_dir",
+    "save_figure",
+]
+
+DEFAULT_OUT_ROOT = Path("out") / "experiments"
+"""Reports go to ``DEFAULT_OUT_ROOT / <experiment name>`` unless ``--out`` says otherwise."""
+
+
+def out_dir(name: str, out: str | os.PathLike[str] | None) -> Path:
+    """The output folder of experiment ``name`` (created): ``out`` or the default location."""
+    path = Path(out) if out is not None else DEFAULT_OUT_ROOT / name
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically (see :func:`atomic_write_bytes`)."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def new_figure(rows: int = 1, cols: int = 1, **kwargs: Any) -> tuple[Any, Any]:
+    """A matplotlib figure and its axes (``plt.subplots`` on the Agg backend)."""
+    return plt.subplots(rows, cols, **kwargs)
+
+
+def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 120) -> Path:
+    """Save ``fig`` as PNG to ``path`` atomically and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi, format="png", bbox_inches="tight")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
+    return path
+
+
+def fmt(value: Any, digits: int = 3) -> str:
+    """A table cell: floats with ``digits`` significant digits, NaN as ``n/a``, else ``str``."""
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        if value != value:  # NaN
+            return "n/a"
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]], digits: int = 3) -> str:
+    """A GitHub Markdown table; cells pass through :func:`fmt`."""
+    if any(len(r) != len(header) for r in rows):
+        raise ValueError(f"every row must have {len(header)} cells like the header {header!r}")
+    lines = [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join("---" for _ in header) + "|",
+    ]
+    lines += ["| " + " | ".join(fmt(c, digits) for c in r) + " |" for r in rows]
+    return "\n".join(lines)

@@ -1,0 +1,256 @@
+"""Adaptive vs non-adaptive tripod gait: torso height variance on flat and rough ground.
+
+Thesis 4.2.2 (Fig. 16): HAntR walked with the fixed-threshold foot-strike detection on
+(adaptive: a swinging leg stops where its error crosses Table 6's threshold) and off
+(non-adaptive: fixed foot height); in the case the thesis shows, adaptive walking halved the
+variance of the torso height (``spec.THESIS_ADAPTIVE_HEIGHT_VARIANCE_RATIO``), but the outcome
+"strongly depended on the initial pose" (7 adaptive and 6 non-adaptive walks).
+
+Simulation: :func:`envs.gait_policy.rollout` of :mod:`hantr_rl.gait` on the CPU backend, one
+batch per terrain and mode with the same seed, so that seed ``i`` of both modes is the same
+randomised robot (friction, masses, payload, Tibia lengths, servo gains, read latency), starting
+from the same perturbed pose and walking in the same direction (spread over one leg spacing).
+Per seed: the variance of the torso's world height over the walk after a start-up time. Seeds
+that fell are left out of the variances and counted. Reported: the mean variance of each mode
+with its 95% interval, the ratio of the means, the paired per-seed ratios, and the strike
+detector's precision, recall and midair stops (:func:`hantr_rl.metrics.strike_stats`).
+
+Run ``python -m experiments.adaptive --out DIR --seeds N`` (N >= 16 for the default report).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from envs import gait_policy
+from envs.locomotion import default_config
+from experiments import _report
+from experiments.max_speed import directions, gait_env
+from hantr_rl import metrics, spec
+from hantr_rl.gait import GaitParams
+
+__all__ = ["ModeRun", "main", "run", "walk"]
+
+NAME = "adaptive"
+TERRAINS = ("flat", "rough")
+MODES = ("adaptive", "non_adaptive")
+DEFAULT_FOOTTIP_SPEED = 0.5
+"""Swing foottip speed [m/s]: a Table 6 row at which the calibration separates free swing from
+contact at the environment's 20 ms loop (see :mod:`experiments.calibration`)."""
+DEFAULT_DESCENT_DEPTH = GaitParams().descent_depth
+"""How far below the support plane segment C reaches [m] (the gait's default)."""
+
+
+@dataclass(frozen=True)
+class ModeRun:
+    """One terrain and gait mode over the seeds.
+
+    Attributes:
+        terrain: ``flat`` or ``rough``.
+        mode: ``adaptive`` or ``non_adaptive``.
+        dt: control period [s].
+        height: torso world height (T, N) [m].
+        variance: torso height variance after the start-up per seed (N,) [m^2], NaN if fell.
+        fell: whether each seed fell or its episode ended (N,).
+        strikes: strike detection stats (adaptive mode), else ``None``.
+        lifts: body lifts per second after the start-up (N,) [1/s]
+            (:func:`hantr_rl.metrics.body_lifts`: a late strike lets a leg push the torso up).
+    """
+
+    terrain: str
+    mode: str
+    dt: float
+    height: np.ndarray
+    variance: np.ndarray
+    fell: np.ndarray
+    strikes: metrics.StrikeStats | None
+    lifts: np.ndarray
+
+
+def walk(
+    terrain: str,
+    mode: str,
+    seeds: int,
+    steps: int,
+    warmup: int,
+    foottip_speed: float = DEFAULT_FOOTTIP_SPEED,
+    nthread: int = 0,
+    descent_depth: float = DEFAULT_DESCENT_DEPTH,
+) -> ModeRun:
+    """Walk ``seeds`` randomised robots with one gait mode on one terrain."""
+    env = gait_env(seeds, seed=0, nthread=nthread, terrain=terrain)
+    ctrl_dt = env.task.config.ctrl_dt
+    params = [
+        GaitParams(foottip_speed=foottip_speed, direction=float(a), mode=mode,
+                   control_period=ctrl_dt, descent_depth=descent_depth)
+        for a in directions(seeds)
+    ]  # fmt: skip
+    r = gait_policy.rollout(env, params, steps)
+    fell = (metrics.falls(r.fell) + metrics.falls(r.done)) > 0
+    z = r.height[warmup:]
+    variance = np.where(fell, np.nan, np.var(z, axis=0))
+    strikes = None
+    if mode == "adaptive":
+        strikes = metrics.strike_stats(r.strike, r.contact, r.swinging, r.dt)
+    lifts = metrics.body_lifts(z) / (z.shape[0] * r.dt)
+    return ModeRun(terrain, mode, r.dt, r.height, variance, fell, strikes, lifts)
+
+
+def _summary(runs: dict[tuple[str, str], ModeRun]) -> tuple[str, dict[str, float]]:
+    rows, ratios = [], {}
+    th = spec.THESIS_ADAPTIVE_HEIGHT_VARIANCE_RATIO
+    for terrain in TERRAINS:
+        a, n = runs.get((terrain, "adaptive")), runs.get((terrain, "non_adaptive"))
+        if a is None or n is None:
+            continue
+        va, vn = metrics.summarize(a.variance * 1e6), metrics.summarize(n.variance * 1e6)
+        ratio = va.mean / vn.mean if vn.mean > 0 else math.nan
+        paired = a.variance / n.variance
+        paired = paired[np.isfinite(paired)]
+        lower = float(np.mean(paired < 1.0)) if paired.size else math.nan
+        ratios[terrain] = ratio
+        s = a.strikes
+        rows.append([
+            terrain, va.n, str(va), str(vn), ratio,
+            float(np.median(paired)) if paired.size else math.nan,
+            f"{lower:.0%}" if paired.size else "n/a", th,
+            f"{int(a.fell.sum())}/{int(n.fell.sum())}",
+            f"{np.mean(a.lifts):.2f}/{np.mean(n.lifts):.2f}",
+            float(np.nanmean(s.precision)) if s else math.nan,
+            float(np.nanmean(s.recall)) if s else math.nan,
+            float(np.nanmean(s.midair_stops)) if s else math.nan,
+        ])  # fmt: skip
+    table = _report.markdown_table(
+        ["terrain", "seeds", "adaptive var [mm^2] (95% CI)", "non-adaptive var [mm^2] (95% CI)",
+         "sim ratio of means", "median paired ratio", "seeds adaptive lower",
+         "thesis ratio (Fig. 16 case)", "falls a/n", "body lifts a/n [1/s]",
+         "strike precision", "strike recall",
+         "midair stops [1/s]"],
+        rows,
+    )  # fmt: skip
+    return table, ratios
+
+
+def _plot(runs: dict[tuple[str, str], ModeRun], warmup: int, path: Path) -> Path:
+    terrains = [t for t in TERRAINS if (t, "adaptive") in runs]
+    fig, axes = _report.new_figure(1, len(terrains), figsize=(6.0 * len(terrains), 3.6),
+                                   squeeze=False)  # fmt: skip
+    for ax, terrain in zip(axes[0], terrains, strict=True):
+        for mode, colour in (("adaptive", "tab:blue"), ("non_adaptive", "tab:red")):
+            r = runs[(terrain, mode)]
+            t = np.arange(r.height.shape[0]) * r.dt
+            ax.plot(
+                t,
+                r.height[:, 0] * 1e3,
+                color=colour,
+                lw=1.0,
+                label=f"{mode.replace('_', '-')}, var {r.variance[0] * 1e6:.2f} mm^2",
+            )
+        ax.axvline(warmup * runs[(terrain, "adaptive")].dt, color="grey", lw=0.6, ls=":")
+        ax.set_title(f"{terrain}: seed 0 (Fig. 16 style)")
+        ax.set_xlabel("time [s] (dotted: variance measured after)")
+        ax.set_ylabel("torso height [mm]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _report.save_figure(fig, path)
+
+
+def run(
+    out: Path,
+    seeds: int = 16,
+    seconds: float = 6.0,
+    warmup_s: float = 1.0,
+    terrains: Sequence[str] = TERRAINS,
+    foottip_speed: float = DEFAULT_FOOTTIP_SPEED,
+    nthread: int = 0,
+    descent_depth: float = DEFAULT_DESCENT_DEPTH,
+) -> tuple[dict[tuple[str, str], ModeRun], str]:
+    """Walk both modes on every terrain; write ``report.md`` and ``torso_height.png``."""
+    dt = default_config().ctrl_dt
+    steps, warmup = int(round(seconds / dt)), int(round(warmup_s / dt))
+    if not 0 < warmup < steps - 1:
+        raise ValueError(f"need 0 < warmup_s < seconds, got {warmup_s} and {seconds}")
+    t0 = time.perf_counter()
+    runs = {
+        (terrain, mode): walk(
+            terrain, mode, seeds, steps, warmup, foottip_speed, nthread, descent_depth
+        )
+        for terrain in terrains
+        for mode in MODES
+    }
+    wall = time.perf_counter() - t0
+    table, ratios = _summary(runs)
+    _plot(runs, warmup, out / "torso_height.png")
+    th = spec.THESIS_ADAPTIVE_HEIGHT_VARIANCE_RATIO
+    diffs = [
+        f"- {terrain}: adaptive / non-adaptive height variance {ratio:.2f} vs the thesis's "
+        f"{th:.2f} in its shown case."
+        for terrain, ratio in ratios.items()
+    ]
+    for terrain in ratios:
+        a, n = runs[(terrain, "adaptive")], runs[(terrain, "non_adaptive")]
+        recall = float(np.nanmean(a.strikes.recall)) if a.strikes else math.nan
+        diffs.append(
+            f"- {terrain}: body lifts {np.mean(a.lifts):.2f}/s adaptive vs "
+            f"{np.mean(n.lifts):.2f}/s non-adaptive, strike recall {recall:.2f}: a strike "
+            "detected late (or missed) lets the descending leg push the torso up until segment "
+            "C ends, the failure thesis 4.2 names for a threshold that is too high."
+        )
+    lines = [
+        "# Adaptive vs non-adaptive tripod gait (thesis 4.2.2, Fig. 16)",
+        "",
+        f"{seeds} seeds per terrain and mode (randomised robots, paired across modes), swing "
+        f"foottip speed {foottip_speed:g} m/s (Table 6 threshold), segment C down to "
+        f"{descent_depth * 1e3:.0f} mm below the support plane, {seconds:g} s walks, height "
+        f"variance after {warmup_s:g} s; control period {dt * 1e3:.0f} ms.",
+        "",
+        table,
+        "",
+        "![torso height](torso_height.png)",
+        "",
+        "## Differences from the thesis",
+        "",
+        *diffs,
+        "- The thesis shows one chosen walk of 13 and says results depended strongly on the "
+        "initial pose; the simulation averages over randomised robots and directions.",
+        "- Height is the torso's world height (on rough ground it includes the terrain under "
+        "the robot); the thesis tracked an Apriltag on a smooth floor.",
+        "",
+        f"Simulation took {wall:.0f} s.",
+    ]
+    text = "\n".join(lines) + "\n"
+    _report.atomic_write_text(out / "report.md", text)
+    return runs, text
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: ``python -m experiments.adaptive [--out DIR] [--seeds N] ...``."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=None, help=f"output folder (default out/experiments/{NAME})")
+    ap.add_argument("--seeds", type=int, default=16, help="robots per terrain and mode")
+    ap.add_argument("--seconds", type=float, default=6.0, help="walk per run [s]")
+    ap.add_argument("--warmup", type=float, default=1.0, help="start-up not measured [s]")
+    ap.add_argument("--terrains", nargs="+", default=list(TERRAINS), choices=TERRAINS)
+    ap.add_argument("--foottip-speed", type=float, default=DEFAULT_FOOTTIP_SPEED, help="[m/s]")
+    ap.add_argument("--descent-depth", type=float, default=DEFAULT_DESCENT_DEPTH, help="[m]")
+    ap.add_argument("--nthread", type=int, default=0, help="MuJoCo threads (0: all CPUs)")
+    args = ap.parse_args(argv)
+    if args.seeds < 2:
+        ap.error("--seeds must be >= 2")
+    out = _report.out_dir(NAME, args.out)
+    _, text = run(out, args.seeds, args.seconds, args.warmup, tuple(args.terrains),
+                  args.foottip_speed, args.nthread, args.descent_depth)  # fmt: skip
+    print(text)
+    print(f"wrote {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,611 @@
+"""Servo model calibration: a swinging leg's regulating error in free air and at ground contact.
+
+The thesis (4.2.1, Fig. 15, Table 6) found its fixed foot-strike thresholds by holding the robot
+still and driving a single leg down onto the floor at several Cartesian foottip speeds, straight
+down and sloped, and plotting the regulating error ``goal - present`` [ticks]. A threshold works
+when the error of a leg moving through free air stays below it and the error of a leg pressed
+into the ground rises above it. This experiment repeats that in simulation, to check that the
+AX-12A model (:mod:`envs.servo`, the joint parameters of :mod:`envs.hantr_model`) reproduces the
+separation Table 6 relies on.
+
+Set-up (all SI units; R0 is the torso frame):
+
+- The MuJoCo model of :func:`envs.hantr_model.make_mj_spec` with the torso's free joint removed:
+  the torso is welded to the world (the thesis's robot stood still on its other legs) at the
+  height at which the floor (``z = 0``) lies one foot radius below ``contact_point`` in R0.
+  Only the test leg collides with the floor; the other legs hold ``q = 0`` in the air.
+- The test leg's foottip target moves along a straight line through ``contact_point`` at the
+  commanded speed: it starts ``lift`` before the contact point (the foot at rest there), passes
+  it, and stops ``overshoot`` beyond it (under the floor), then holds. Targets go through the
+  IKT (:func:`hantr_rl.kinematics_np.leg_ikt`, ideal orientation ``o = -z``) once per control
+  period; the goal of period ``k`` is the path point at the period's end.
+- Before every physics step the AX-12A torque law (:func:`envs.servo.servo_torque`, with the
+  nominal :class:`envs.servo.ServoParams` as :meth:`envs.locomotion.Locomotion.servo` builds
+  them) sets the joint torques.
+- As the environment does (:meth:`envs.locomotion.Locomotion.observe`), the joints are read
+  ``read_latency`` before the end of each control period and quantised to ticks; the leg's
+  error is the mean over its four joints of ``|goal_ticks - present_ticks|``, the "average
+  regulating error over the leg" the strike detector (:mod:`hantr_rl.gait`) compares with the
+  threshold; the Femur-Tibia mean, the two joints that carry the signal, is reported too
+  (:data:`JOINT_SETS`).
+- The command runs the thesis's 50 ms loop (``spec.CONTROL_PERIOD``, under which Table 6 was
+  found) and the environment's 20 ms one.
+- The same run is made twice: once with the floor (contact) and once with the floor's collision
+  switched off (free air). The free-air error is the swing's signal the threshold must not
+  trigger on; the contact error after ``contact_delay`` is what it must trigger on.
+
+Run ``python -m experiments.calibration --out DIR`` for the Markdown report and the plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from envs import hantr_model as hm
+from envs.locomotion import LocomotionConfig, RandomizationConfig
+from envs.servo import ServoParams, servo_torque
+from experiments import _report
+from hantr_rl import kinematics_np, spec
+
+__all__ = [
+    "TRAJECTORIES",
+    "CalibrationConfig",
+    "SwingTrace",
+    "SeparationRow",
+    "calibrate",
+    "fixed_torso_model",
+    "main",
+    "simulate_swing",
+    "threshold_for",
+]
+
+NAME = "calibration"
+
+TRAJECTORIES: dict[str, tuple[float, float]] = {
+    "down": (0.0, -1.0),
+    "slope45": (math.sqrt(0.5), -math.sqrt(0.5)),
+}
+"""Direction of travel of the foottip target in the leg's radial-vertical plane, (radial, z):
+straight down, and a 45 deg descent moving outward (thesis 4.2.1: "straight down, sloped")."""
+
+_DEFAULT_LATENCY = float(np.mean(RandomizationConfig().read_latency))
+"""Mid-point of the environment's randomised read latency [s]."""
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """What the calibration varies.
+
+    Attributes:
+        speeds: foottip speeds [m/s]; default the speeds of Table 6.
+        trajectories: names from :data:`TRAJECTORIES`.
+        leg: the swinging leg, 0..5.
+        contact_point: where the foottip E meets the floor, in the leg's azimuth frame
+            (radial, z) [m]; inside the IKT's workspace for every trajectory.
+        lift: distance along the path from the start to the contact point [m].
+        overshoot: distance along the path beyond the contact point (below the floor) at which
+            the target stops [m].
+        hold: time the target holds at its end before the run stops [s].
+        ctrl_dt: control period: one goal write and one reading per period [s]. Default the
+            thesis's 50 ms loop (``spec.CONTROL_PERIOD``), under which Table 6 was found.
+        sim_dt: physics step [s].
+        read_latency: age of the joint reading at the end of each period [s], as the
+            environment models it; default the mid-point of its randomisation range.
+        noise_ticks: standard deviation of the reading noise [ticks] (the environment's is 1).
+        contact_delay: time after the first true contact at which the contact error is taken
+            [s] (the thesis's loop reacts within one period).
+        seed: seed of the reading noise.
+        servo: servo parameters of every joint.
+        model_options: extra :class:`envs.hantr_model.ModelOptions` (terrain is always flat).
+    """
+
+    speeds: tuple[float, ...] = tuple(float(v) for v in spec.STRIKE_THRESHOLD_SPEEDS)
+    trajectories: tuple[str, ...] = tuple(TRAJECTORIES)
+    leg: int = 0
+    contact_point: tuple[float, float] = (0.21, -0.145)
+    lift: float = 0.02
+    overshoot: float = 0.04
+    hold: float = 0.15
+    ctrl_dt: float = spec.CONTROL_PERIOD
+    sim_dt: float = 0.002
+    read_latency: float = _DEFAULT_LATENCY
+    noise_ticks: float = 0.0
+    contact_delay: float = 0.05
+    seed: int = 0
+    servo: ServoParams = field(default_factory=ServoParams)
+    model_options: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        """Validate on construction, naming the field to fix."""
+        if not self.speeds or any(not (v > 0 and math.isfinite(v)) for v in self.speeds):
+            raise ValueError(f"speeds must be positive finite m/s values, got {self.speeds!r}")
+        unknown = [t for t in self.trajectories if t not in TRAJECTORIES]
+        if unknown or not self.trajectories:
+            raise ValueError(f"trajectories must be among {tuple(TRAJECTORIES)}, got {unknown}")
+        if not 0 <= self.leg < spec.NUM_LEGS:
+            raise ValueError(f"leg must be in 0..{spec.NUM_LEGS - 1}, got {self.leg}")
+        for name in ("lift", "overshoot", "ctrl_dt", "sim_dt"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("hold", "noise_ticks", "contact_delay", "read_latency"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        ratio = self.ctrl_dt / self.sim_dt
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError(f"ctrl_dt {self.ctrl_dt} must be a multiple of sim_dt {self.sim_dt}")
+        if self.read_latency >= self.ctrl_dt:
+            raise ValueError(
+                f"read_latency {self.read_latency} must be below ctrl_dt {self.ctrl_dt}"
+            )
+        for traj in self.trajectories:
+            s = np.linspace(-self.lift, self.overshoot, 61)
+            _, status = kinematics_np.leg_ikt(
+                _path_points(self, traj, s), np.array([0.0, 0.0, -1.0]), self.leg
+            )
+            if np.any(status != kinematics_np.IKStatus.OK):
+                raise ValueError(
+                    f"trajectory {traj!r} through contact_point {self.contact_point} leaves the "
+                    f"IKT workspace (statuses {sorted(set(status.tolist()))}): move the contact "
+                    "point or shorten lift/overshoot"
+                )
+
+    @property
+    def n_substeps(self) -> int:
+        """Physics steps per control period."""
+        return int(round(self.ctrl_dt / self.sim_dt))
+
+    @property
+    def read_substep(self) -> int:
+        """Index of the substep after which the joints are read (as the environment)."""
+        latency_steps = int(round(self.read_latency / self.sim_dt))
+        return min(max(self.n_substeps - 1 - latency_steps, 0), self.n_substeps - 1)
+
+
+def _path_points(cfg: CalibrationConfig, trajectory: str, s: np.ndarray) -> np.ndarray:
+    """Foottip targets in R0 at path coordinates ``s`` (..,) [m] (0 at the contact point)."""
+    radial, vertical = TRAJECTORIES[trajectory]
+    az = float(spec.LEG_AZIMUTH[cfg.leg])
+    u = np.array([math.cos(az), math.sin(az), 0.0])
+    contact = cfg.contact_point[0] * u + np.array([0.0, 0.0, cfg.contact_point[1]])
+    direction = radial * u + np.array([0.0, 0.0, vertical])
+    return contact + np.asarray(s, dtype=float)[..., None] * direction
+
+
+def threshold_for(speed: float) -> float:
+    """Table 6's threshold [ticks] at ``speed`` [m/s], interpolated linearly between its rows."""
+    return float(np.interp(speed, spec.STRIKE_THRESHOLD_SPEEDS, spec.STRIKE_THRESHOLD_TICKS))
+
+
+@dataclass(frozen=True)
+class _FixedTorso:
+    model: mujoco.MjModel
+    qpos_adr: np.ndarray  # (24,)
+    dof_adr: np.ndarray  # (24,)
+    actuator_id: np.ndarray  # (24,)
+    touch_adr: np.ndarray  # (6,)
+    floor_geom: int
+
+
+def fixed_torso_model(cfg: CalibrationConfig) -> _FixedTorso:
+    """HAntR with its torso welded to the world, the floor one foot radius below the contact.
+
+    Only the test leg's foot and Tibia tube collide with the floor.
+    """
+    opts = dict(cfg.model_options)
+    opts["terrain"] = "flat"
+    opts["timestep"] = cfg.sim_dt
+    s = hm.make_mj_spec(**opts)
+    s.delete(s.joint(hm.FREE_JOINT))
+    for key in list(s.keys):  # keyframes carry the free joint's qpos
+        s.delete(key)
+    s.body(hm.TORSO_BODY).pos = [0.0, 0.0, spec.FOOTTIP_RADIUS - cfg.contact_point[1]]
+    m = s.compile()
+    other = [leg for leg in hm.LEGS if leg != cfg.leg]
+    names = [hm.FOOT_GEOM_NAMES[leg] for leg in other]
+    names += [hm.TIBIA_TUBE_GEOM_NAMES[leg] for leg in other] + [hm.TORSO_GEOM]
+    for name in names:
+        gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+        m.geom_contype[gid] = 0
+        m.geom_conaffinity[gid] = 0
+
+    def ids(obj: mujoco.mjtObj, names: Sequence[str]) -> np.ndarray:
+        return np.array([mujoco.mj_name2id(m, obj, n) for n in names], dtype=np.int64)
+
+    joints = ids(mujoco.mjtObj.mjOBJ_JOINT, hm.JOINT_NAMES)
+    touch = ids(mujoco.mjtObj.mjOBJ_SENSOR, hm.TOUCH_SENSOR_NAMES)
+    return _FixedTorso(
+        model=m,
+        qpos_adr=m.jnt_qposadr[joints].astype(np.int64),
+        dof_adr=m.jnt_dofadr[joints].astype(np.int64),
+        actuator_id=ids(mujoco.mjtObj.mjOBJ_ACTUATOR, hm.ACTUATOR_NAMES),
+        touch_adr=m.sensor_adr[touch].astype(np.int64),
+        floor_geom=int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, hm.FLOOR_GEOM)),
+    )
+
+
+@dataclass(frozen=True)
+class SwingTrace:
+    """One swing, one reading per control period.
+
+    Attributes:
+        time: reading instants from the start [s], (T,).
+        error_ticks: ``goal - present`` of the leg's joints [ticks], (T, 4), chain order.
+        moving: whether the target was still moving during the period, (T,).
+        contact: whether the foot touched the floor at the reading, (T,).
+        contact_time: first true contact [s] (any substep), NaN without one.
+        nominal_contact_time: when the target passes the contact point, ``lift / speed`` [s].
+    """
+
+    time: np.ndarray
+    error_ticks: np.ndarray
+    moving: np.ndarray
+    contact: np.ndarray
+    contact_time: float
+    nominal_contact_time: float
+
+    def mean_error(self, joints: Sequence[int]) -> np.ndarray:
+        """Mean of ``|error_ticks|`` over ``joints`` (indices 0..3 in chain order), (T,)."""
+        return np.mean(np.abs(self.error_ticks[:, list(joints)]), axis=-1)
+
+
+def simulate_swing(
+    cfg: CalibrationConfig,
+    speed: float,
+    trajectory: str,
+    floor: bool,
+    world: _FixedTorso | None = None,
+) -> SwingTrace:
+    """Drive the test leg along ``trajectory`` at ``speed`` [m/s], with or without the floor."""
+    world = world if world is not None else fixed_torso_model(cfg)
+    m = world.model
+    contype = m.geom_contype[world.floor_geom], m.geom_conaffinity[world.floor_geom]
+    if not floor:
+        m.geom_contype[world.floor_geom] = 0
+        m.geom_conaffinity[world.floor_geom] = 0
+    try:
+        return _run(cfg, world, speed, trajectory)
+    finally:
+        m.geom_contype[world.floor_geom], m.geom_conaffinity[world.floor_geom] = contype
+
+
+def _run(cfg: CalibrationConfig, world: _FixedTorso, speed: float, trajectory: str) -> SwingTrace:
+    m = world.model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(cfg.seed)
+    leg_slice = slice(spec.JOINTS_PER_LEG * cfg.leg, spec.JOINTS_PER_LEG * (cfg.leg + 1))
+    travel = cfg.lift + cfg.overshoot
+    n_steps = int(math.ceil((travel / speed + cfg.hold) / cfg.ctrl_dt))
+    s = np.minimum(speed * cfg.ctrl_dt * np.arange(1, n_steps + 1), travel) - cfg.lift
+    targets = _path_points(cfg, trajectory, s)
+    q_leg, status = kinematics_np.leg_ikt(targets, np.array([0.0, 0.0, -1.0]), cfg.leg)
+    if np.any(status != kinematics_np.IKStatus.OK):  # __post_init__ checked the line
+        raise RuntimeError(f"IKT failed along the path: statuses {sorted(set(status.tolist()))}")
+    q_start, _ = kinematics_np.leg_ikt(
+        _path_points(cfg, trajectory, np.array(-cfg.lift)), np.array([0.0, 0.0, -1.0]), cfg.leg
+    )
+    goal = np.zeros(spec.NUM_JOINTS)
+    goal[leg_slice] = q_start
+    d.qpos[world.qpos_adr] = goal
+    mujoco.mj_forward(m, d)
+
+    times, errors, contacts = [], [], []
+    contact_time = math.nan
+    read_at = cfg.read_substep
+    for k in range(n_steps):
+        goal[leg_slice] = q_leg[k]
+        read_q = None
+        for sub in range(cfg.n_substeps):
+            q, qd = d.qpos[world.qpos_adr], d.qvel[world.dof_adr]
+            d.ctrl[world.actuator_id] = servo_torque(goal, q, qd, cfg.servo)
+            mujoco.mj_step(m, d)
+            touching = d.sensordata[world.touch_adr[cfg.leg]] > 1e-3
+            if touching and math.isnan(contact_time):
+                contact_time = float(d.time)
+            if sub == read_at:
+                read_q = d.qpos[world.qpos_adr][leg_slice].copy()
+                contacts.append(bool(touching))
+                times.append(float(d.time))
+        noise = cfg.noise_ticks * rng.standard_normal(spec.JOINTS_PER_LEG)
+        present = np.rint(read_q / spec.AX12_RAD_PER_TICK + noise)
+        goal_ticks = np.rint(goal[leg_slice] / spec.AX12_RAD_PER_TICK)
+        errors.append(goal_ticks - present)
+    err = np.asarray(errors)
+    moving = speed * cfg.ctrl_dt * np.arange(1, n_steps + 1) <= travel + 1e-12
+    return SwingTrace(
+        time=np.asarray(times),
+        error_ticks=err,
+        moving=moving,
+        contact=np.asarray(contacts),
+        contact_time=contact_time,
+        nominal_contact_time=cfg.lift / speed,
+    )
+
+
+JOINT_SETS: dict[str, tuple[int, ...]] = {
+    "leg": (spec.COXA, spec.TROCHANTER, spec.FEMUR, spec.TIBIA),
+    "femur_tibia": (spec.FEMUR, spec.TIBIA),
+}
+"""Joints averaged into the leg's error: all four ("average regulating error on the entire
+leg", thesis 4.2), or Femur and Tibia, the two that carry the strike signal (thesis 4.2, 4.3.3:
+"Average Femur-Tibia error")."""
+
+
+@dataclass(frozen=True)
+class SeparationRow:
+    """Free-air vs contact error of one control period, joint set, speed and trajectory.
+
+    Attributes:
+        ctrl_dt: control period [s].
+        joints: name of the joint set (:data:`JOINT_SETS`).
+        speed: foottip speed [m/s].
+        trajectory: trajectory name.
+        threshold: Table 6's threshold at this speed [ticks].
+        free_max: largest mean error in free air while the target moves [ticks].
+        contact_error: mean error at the first reading ``contact_delay`` or more after the
+            first true contact [ticks] (NaN if the foot never touched).
+        contact_peak: largest mean error once in contact [ticks].
+        latency: time from the first true contact to the first reading at or above the
+            threshold [s] (NaN if never).
+        separated: ``free_max < threshold <= contact_error``.
+    """
+
+    ctrl_dt: float
+    joints: str
+    speed: float
+    trajectory: str
+    threshold: float
+    free_max: float
+    contact_error: float
+    contact_peak: float
+    latency: float
+    separated: bool
+
+
+def separation(
+    cfg: CalibrationConfig,
+    air: SwingTrace,
+    touch: SwingTrace,
+    speed: float,
+    trajectory: str,
+    joints: str,
+) -> SeparationRow:
+    """Summarise a free-air and a contact run of the same swing (see :class:`SeparationRow`)."""
+    thr = threshold_for(speed)
+    air_err, touch_err = air.mean_error(JOINT_SETS[joints]), touch.mean_error(JOINT_SETS[joints])
+    free_max = float(np.max(air_err[air.moving]))
+    contact_error = contact_peak = latency = math.nan
+    if not math.isnan(touch.contact_time):
+        since = touch.time >= touch.contact_time
+        after = touch.time >= touch.contact_time + cfg.contact_delay - 1e-9
+        if after.any():
+            contact_error = float(touch_err[after][0])
+        if since.any():
+            contact_peak = float(np.max(touch_err[since]))
+        above = since & (touch_err >= thr)
+        if above.any():
+            latency = float(touch.time[above][0] - touch.contact_time)
+    separated = bool(free_max < thr <= contact_error)  # False when contact_error is NaN
+    return SeparationRow(
+        cfg.ctrl_dt, joints, speed, trajectory, thr, free_max, contact_error, contact_peak,
+        latency, separated,
+    )  # fmt: skip
+
+
+Traces = dict[tuple[float, str, bool], SwingTrace]
+"""Swing traces keyed ``(speed, trajectory, floor)``."""
+
+
+def calibrate(cfg: CalibrationConfig) -> tuple[list[SeparationRow], Traces]:
+    """Run every speed and trajectory of ``cfg`` in free air and into the floor.
+
+    Returns:
+        Summary rows (joint set, then speed, then trajectory) and the traces.
+    """
+    world = fixed_torso_model(cfg)
+    traces: Traces = {}
+    for speed in cfg.speeds:
+        for traj in cfg.trajectories:
+            for floor in (False, True):
+                traces[(speed, traj, floor)] = simulate_swing(cfg, speed, traj, floor, world)
+    rows = [
+        separation(cfg, traces[(v, t, False)], traces[(v, t, True)], v, t, joints)
+        for joints in JOINT_SETS
+        for v in cfg.speeds
+        for t in cfg.trajectories
+    ]
+    return rows, traces
+
+
+# --------------------------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------------------------
+def plot_traces(cfg: CalibrationConfig, traces: Traces, joints: str, path: Path) -> Path:
+    """Mean error vs time per speed, free air and contact, with Table 6's thresholds."""
+    n = len(cfg.speeds)
+    fig, axes = _report.new_figure(1, n, figsize=(4.0 * n, 3.4), squeeze=False)
+    styles = {"down": "-", "slope45": "--"}
+    for ax, speed in zip(axes[0], cfg.speeds, strict=True):
+        for traj in cfg.trajectories:
+            style = styles.get(traj, ":")
+            for floor, colour in ((False, "tab:blue"), (True, "tab:red")):
+                tr = traces[(speed, traj, floor)]
+                label = f"{traj}, {'contact' if floor else 'free air'}"
+                err = tr.mean_error(JOINT_SETS[joints])
+                ax.plot(tr.time, err, style, color=colour, label=label, marker=".", ms=3)
+            tc = traces[(speed, traj, True)].contact_time
+            if not math.isnan(tc):
+                ax.axvline(tc, color="grey", lw=0.6, ls=style)
+        ax.axhline(threshold_for(speed), color="k", lw=1.2, label="Table 6 threshold")
+        ax.set_title(f"{speed:g} m/s, {cfg.ctrl_dt * 1e3:.0f} ms loop")
+        ax.set_xlabel("time [s] (grey: first contact)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel(f"mean |goal - present|, {joints} [ticks]")
+    axes[0][-1].legend(fontsize=7)
+    return _report.save_figure(fig, path)
+
+
+def _servo_text(params: ServoParams) -> str:
+    values = {f.name: getattr(params, f.name) for f in dataclasses.fields(params)}
+    return ", ".join(f"{k}={v:.4g}" for k, v in values.items())
+
+
+def rows_table(rows: Sequence[SeparationRow], contact_delay: float) -> str:
+    """The summary rows as a Markdown table."""
+    return _report.markdown_table(
+        ["loop [ms]", "joints", "speed [m/s]", "trajectory", "Table 6 threshold [ticks]",
+         "sim free-air max [ticks]", f"sim contact +{contact_delay * 1e3:.0f} ms [ticks]",
+         "sim contact peak [ticks]", "detection latency [ms]", "separated"],
+        [[r.ctrl_dt * 1e3, r.joints, r.speed, r.trajectory, r.threshold, r.free_max,
+          r.contact_error, r.contact_peak, r.latency * 1e3, r.separated] for r in rows],
+    )  # fmt: skip
+
+
+def differences(rows: Sequence[SeparationRow]) -> list[str]:
+    """An honest account, one bullet a line, of where the simulation agrees with Table 6."""
+    lines = []
+    for (dt, joints), group in _groups(rows).items():
+        bad_free = [f"{r.speed:g} {r.trajectory}" for r in group if not r.free_max < r.threshold]
+        bad_contact = [
+            f"{r.speed:g} {r.trajectory}" for r in group if not r.contact_error >= r.threshold
+        ]
+        head = f"{dt * 1e3:.0f} ms loop, {joints} mean:"
+        if not bad_free and not bad_contact:
+            lines.append(f"- {head} Table 6 separates free swing from contact at every speed.")
+            continue
+        parts = []
+        if bad_free:
+            parts.append(f"free swing reaches the threshold at {', '.join(bad_free)} m/s")
+        if bad_contact:
+            parts.append(f"contact stays below it after the delay at {', '.join(bad_contact)} m/s")
+        lines.append(f"- {head} " + "; ".join(parts) + ".")
+    return lines
+
+
+def _groups(rows: Sequence[SeparationRow]) -> dict[tuple[float, str], list[SeparationRow]]:
+    groups: dict[tuple[float, str], list[SeparationRow]] = {}
+    for r in rows:
+        groups.setdefault((r.ctrl_dt, r.joints), []).append(r)
+    return groups
+
+
+def write_report(
+    cfgs: Sequence[CalibrationConfig],
+    rows: Sequence[SeparationRow],
+    figures: Sequence[str],
+    out: Path,
+    seconds: float,
+) -> str:
+    """Write ``report.md`` into ``out`` (figures already there); return the Markdown."""
+    cfg = cfgs[0]
+    n_sep = sum(r.separated for r in rows)
+    lines = [
+        "# Servo model calibration (thesis 4.2.1, Fig. 15, Table 6)",
+        "",
+        "Regulating error `|goal - present|` of a swinging leg, averaged over its joints, read "
+        f"{cfg.read_latency * 1e3:.1f} ms before the end of each control period and quantised to "
+        f"ticks, as the environment reads it. Torso welded; leg {cfg.leg}'s foottip driven with "
+        f"the IKT along a straight line, {cfg.lift * 1e3:.0f} mm before and "
+        f"{cfg.overshoot * 1e3:.0f} mm past the contact point (radial "
+        f"{cfg.contact_point[0] * 1e3:.0f} mm, z {cfg.contact_point[1] * 1e3:.0f} mm in R0), once "
+        "in free air and once into the floor. Thresholds: Table 6 "
+        "(`spec.STRIKE_THRESHOLD_SPEEDS/TICKS`), never moved.",
+        "",
+        rows_table(rows, cfg.contact_delay),
+        "",
+        f"Separated (free-air max < threshold <= contact error): {n_sep} of {len(rows)}.",
+        "",
+        f"Servo: {_servo_text(cfg.servo)}. Simulation took {seconds:.1f} s.",
+        "",
+        *[f"![{name}]({name})" for name in figures],
+        "",
+        "## Differences from the thesis",
+        "",
+        "- The thesis publishes only the thresholds it read off its plots (Table 6), not the "
+        "error levels; the comparison is whether those thresholds separate free swing from "
+        "contact in simulation as they did on the robot.",
+        *differences(rows),
+        "- The contact error is mostly geometric: with the torso welded and the foot stopped, "
+        "it is the commanded penetration mapped through the inverse Jacobian, bounded by the "
+        f"{cfg.overshoot * 1e3:.0f} mm overshoot the leg's workspace allows on this line; the "
+        "servo model sets only the free-swing side.",
+        "- The torso is welded; on the robot it stood on its other legs, whose compliance gives "
+        "a little at contact (lower contact error).",
+        "- The thesis's bus loop read the servos one after another within its 48 ms loop; the "
+        "simulation reads the leg's joints at one instant, as the environment does.",
+    ]
+    text = "\n".join(lines) + "\n"
+    _report.atomic_write_text(out / "report.md", text)
+    return text
+
+
+def run(
+    out: Path,
+    periods: Sequence[float] = (spec.CONTROL_PERIOD,),
+    **overrides: Any,
+) -> tuple[list[SeparationRow], str]:
+    """Calibrate at every control period, write the plots and the report into ``out``.
+
+    Args:
+        out: output folder (created).
+        periods: control periods to run [s].
+        **overrides: :class:`CalibrationConfig` fields.
+
+    Returns:
+        The summary rows and the Markdown text.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    cfgs, rows, figures = [], [], []
+    for dt in periods:
+        cfg = CalibrationConfig(ctrl_dt=dt, **overrides)
+        r, traces = calibrate(cfg)
+        cfgs.append(cfg)
+        rows += r
+        for joints in JOINT_SETS:
+            name = f"error_vs_time_{dt * 1e3:.0f}ms_{joints}.png"
+            plot_traces(cfg, traces, joints, out / name)
+            figures.append(name)
+    text = write_report(cfgs, rows, figures, out, time.perf_counter() - t0)
+    return rows, text
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: ``python -m experiments.calibration [--out DIR] [--speeds ...]``."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=None, help=f"output folder (default out/experiments/{NAME})")
+    ap.add_argument("--speeds", type=float, nargs="+", default=None, help="foottip speeds [m/s]")
+    ap.add_argument("--trajectories", nargs="+", default=None, choices=tuple(TRAJECTORIES))
+    ap.add_argument(
+        "--periods",
+        type=float,
+        nargs="+",
+        default=[spec.CONTROL_PERIOD, LocomotionConfig().ctrl_dt],
+        help="control periods [s] (default: the thesis's 50 ms loop and the env's ctrl_dt)",
+    )
+    ap.add_argument("--read-latency", type=float, default=_DEFAULT_LATENCY, help="[s]")
+    ap.add_argument("--noise-ticks", type=float, default=0.0, help="reading noise [ticks]")
+    args = ap.parse_args(argv)
+    kw: dict[str, Any] = {"read_latency": args.read_latency, "noise_ticks": args.noise_ticks}
+    if args.speeds:
+        kw["speeds"] = tuple(args.speeds)
+    if args.trajectories:
+        kw["trajectories"] = tuple(args.trajectories)
+    out = _report.out_dir(NAME, args.out)
+    _, text = run(out, tuple(args.periods), **kw)
+    print(text)
+    print(f"wrote {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

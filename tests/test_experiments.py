@@ -1,0 +1,179 @@
+"""Fast versions of the thesis experiments in :mod:`experiments`: outputs exist, numbers are sane.
+
+Each test runs a small version (one speed, short ramps, few seeds) of a command and checks the
+physics against bounds with named tolerances, not against recorded outputs.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from envs import hantr_model as hm
+from experiments import _report, adaptive, calibration, max_speed, slope
+from hantr_rl import spec
+
+CAL_SPEED = 0.3
+"""Foottip speed of the fast calibration test [m/s] (a Table 6 row)."""
+MAX_DETECTION_PERIODS = 3
+"""A strike must be detected within this many control periods after contact [-]."""
+MIN_SWING_ERROR_TICKS = 1.0
+"""A leg moving at CAL_SPEED lags its goal by at least this much in free air [ticks]."""
+FRICTION_ANGLE_MARGIN = math.radians(2.0)
+"""Nothing can stand beyond the feet's friction angle; margin for the soft contacts [rad]."""
+MIN_SLOPE_ANGLE = math.radians(5.0)
+"""Both leg modes hold at least this tilt (the level stance has a wide margin) [rad]."""
+MAX_FT_ERROR_TICKS = 40.0
+"""Mean Femur-Tibia error stays well below stall (33 ticks past the margin saturates) [ticks]."""
+
+
+@pytest.fixture(scope="module")
+def cal_result() -> tuple[calibration.CalibrationConfig, list, dict]:
+    cfg = calibration.CalibrationConfig(speeds=(CAL_SPEED,), trajectories=("down",), hold=0.05)
+    rows, traces = calibration.calibrate(cfg)
+    return cfg, rows, traces
+
+
+def test_calibration_separates_free_swing_from_contact(cal_result: tuple) -> None:
+    cfg, rows, traces = cal_result
+    (row,) = [r for r in rows if r.joints == "leg"]
+    assert row.threshold == pytest.approx(
+        spec.STRIKE_THRESHOLD_TICKS[list(spec.STRIKE_THRESHOLD_SPEEDS).index(CAL_SPEED)]
+    )
+    # The real outcome of the servo model at 0.3 m/s and the thesis's 50 ms loop: free swing
+    # below Table 6's threshold, the leg pressed into the floor above it, detected promptly.
+    assert MIN_SWING_ERROR_TICKS < row.free_max < row.threshold
+    assert row.contact_error >= row.threshold
+    assert row.separated
+    assert 0.0 <= row.latency <= MAX_DETECTION_PERIODS * cfg.ctrl_dt
+    air = traces[(CAL_SPEED, "down", False)]
+    touch = traces[(CAL_SPEED, "down", True)]
+    assert not air.contact.any() and math.isnan(air.contact_time)
+    # The foot meets the floor within one control period of the target passing the contact
+    # point (the servo lags the goal by less than that at this speed).
+    assert abs(touch.contact_time - touch.nominal_contact_time) < 2 * cfg.ctrl_dt
+
+
+def test_calibration_contact_error_grows_with_penetration(cal_result: tuple) -> None:
+    _, _, traces = cal_result
+    touch = traces[(CAL_SPEED, "down", True)]
+    err = touch.mean_error(calibration.JOINT_SETS["leg"])
+    after = touch.time > touch.contact_time
+    moving_after = after & touch.moving
+    assert moving_after.sum() >= 2
+    # While the goal keeps going into the floor the error keeps rising (the foot cannot follow).
+    assert np.all(np.diff(err[moving_after]) > 0)
+
+
+def test_calibration_command_writes_report_and_plots(tmp_path: Path) -> None:
+    rc = calibration.main(
+        ["--out", str(tmp_path), "--speeds", "0.1", "--trajectories", "down", "--periods", "0.05"]
+    )
+    assert rc == 0
+    text = (tmp_path / "report.md").read_text()
+    assert "Table 6" in text and "| 50 | leg | 0.1 | down | 10 |" in text
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pngs == ["error_vs_time_50ms_femur_tibia.png", "error_vs_time_50ms_leg.png"]
+    assert not list(tmp_path.glob(".*.tmp")) and not list(tmp_path.glob(".*.png"))
+
+
+def test_calibration_rejects_paths_outside_the_workspace() -> None:
+    with pytest.raises(ValueError, match="workspace"):
+        calibration.CalibrationConfig(contact_point=(0.21, -0.10))
+    with pytest.raises(ValueError, match="trajectories"):
+        calibration.CalibrationConfig(trajectories=("sideways",))
+
+
+@pytest.fixture(scope="module")
+def slope_runs() -> dict[str, slope.SlopeResult]:
+    cfg = slope.SlopeConfig(rate=math.radians(4.0), max_angle=math.radians(35.0), settle=0.3)
+    return {mode: slope.run_slope(cfg, mode, seed=0) for mode in slope.MODES}
+
+
+def test_slope_angles_and_errors_are_physical(slope_runs: dict) -> None:
+    friction_angle = math.atan(hm.ModelOptions().foot_friction[0])
+    for mode, r in slope_runs.items():
+        assert r.end in slope.ENDS, mode
+        assert MIN_SLOPE_ANGLE < r.angle < friction_angle + FRICTION_ANGLE_MARGIN, mode
+        assert 0.0 < r.ft_error_mean < MAX_FT_ERROR_TICKS, mode
+    # 3 DoF: fixed goals, so the Femur-Tibia errors grow with the load's downhill share.
+    r3, r4 = slope_runs["3dof"], slope_runs["4dof"]
+    early = r3.trace_ft_error[r3.trace_angle > 0][:10].mean()
+    assert r3.ft_error_end > early
+    # 4 DoF aligns the legs with gravity and loads Femur and Tibia less (thesis: 3.5 vs 8.4).
+    assert r4.ft_error_end < r3.ft_error_end
+    # 3 DoF never changes its goals, so its IKT never fails.
+    assert math.isnan(r3.ikt_angle)
+
+
+def test_slope_command_writes_report(tmp_path: Path) -> None:
+    results, text = slope.run(
+        tmp_path, seeds=1, rate=math.radians(6.0), max_angle=math.radians(30.0), settle=0.2
+    )
+    assert {r.mode for r in results} == set(slope.MODES)
+    assert "Table 8" in text and f"{math.degrees(spec.THESIS_SLOPE_4DOF[0]):.1f}" in text
+    assert (tmp_path / "report.md").read_text() == text
+    assert (tmp_path / "ft_error_vs_angle.png").stat().st_size > 0
+
+
+def test_slope_hexagon_is_the_thesis_one() -> None:
+    feet = slope.hexagon_feet(*spec.SLOPE_HEXAGON)
+    np.testing.assert_allclose(np.linalg.norm(feet[:, :2], axis=-1), spec.SLOPE_HEXAGON[0])
+    np.testing.assert_allclose(feet[:, 2], -spec.SLOPE_HEXAGON[1])
+
+
+def test_report_helpers(tmp_path: Path) -> None:
+    path = _report.atomic_write_text(tmp_path / "a" / "r.md", "x")
+    assert path.read_text() == "x" and [p.name for p in path.parent.iterdir()] == ["r.md"]
+    table = _report.markdown_table(["a", "b"], [[1.23456, float("nan")], [True, "s"]])
+    assert table.splitlines()[2] == "| 1.23 | n/a |" and table.splitlines()[3] == "| yes | s |"
+    with pytest.raises(ValueError, match="cells"):
+        _report.markdown_table(["a"], [[1, 2]])
+
+
+MIN_SPEED_FRACTION = 0.8
+"""At a slow swing the servos follow: the torso reaches this fraction of the nominal speed."""
+MAX_SPEED_FRACTION = 1.25
+"""Nor can it walk much faster than the gait's nominal speed (only by foot slip or lurching)."""
+MAX_HEIGHT_STD = 0.01
+"""Torso height wobbles by less than this over a flat walk [m]."""
+GAIT_STEPS = 100
+"""Control periods of the gait tests (2 s at 50 Hz)."""
+GAIT_WARMUP = 25
+
+
+def test_max_speed_tracks_the_nominal_speed_when_slow() -> None:
+    loop = max_speed.LOOPS["env"]
+    (point,) = max_speed.measure(loop, [0.06], seeds=2, steps=GAIT_STEPS, warmup=GAIT_WARMUP,
+                                 nthread=1, speeds=[0.5])  # fmt: skip
+    assert point.error == "" and point.falls == 0
+    assert point.speeds.shape == (2,)
+    assert np.all(point.speeds > MIN_SPEED_FRACTION * point.nominal)
+    assert np.all(point.speeds < MAX_SPEED_FRACTION * point.nominal)
+
+
+def test_max_speed_reports_unreachable_settings() -> None:
+    loop = max_speed.LOOPS["env"]
+    (point,) = max_speed.measure(loop, [0.5], seeds=2, steps=GAIT_STEPS, warmup=GAIT_WARMUP,
+                                 speeds=[0.5])  # fmt: skip
+    assert "GaitParams" in point.error and point.speeds.size == 0 and math.isnan(point.mean)
+
+
+def test_adaptive_walk_height_variance_and_strikes() -> None:
+    runs = {
+        mode: adaptive.walk(
+            "flat", mode, seeds=2, steps=GAIT_STEPS, warmup=GAIT_WARMUP, nthread=1
+        )  # fmt: skip
+        for mode in adaptive.MODES
+    }
+    for mode, r in runs.items():
+        assert not r.fell.any(), mode
+        assert np.all(np.isfinite(r.variance)) and np.all(r.variance > 0), mode
+        assert np.all(np.sqrt(r.variance) < MAX_HEIGHT_STD), mode
+    s = runs["adaptive"].strikes
+    assert s is not None and np.all(s.detections > 0)
+    assert np.all((s.precision >= 0) & (s.precision <= 1))
+    assert runs["non_adaptive"].strikes is None
