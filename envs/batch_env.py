@@ -127,6 +127,43 @@ class BatchLocomotion:
         self.batch.set_const()
 
     # ------------------------------------------------------------------------------------
+    _PHYSICS_STATE = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl")
+    """MjData state the checkpoint keeps: everything ``step`` integrates or warm-starts from."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly from here (numpy arrays, picklable).
+
+        The per-slot randomised models are not included: they are drawn from ``seed`` at
+        construction, so a backend built with the same arguments has them already.
+        """
+        if not self.info:
+            raise RuntimeError("call reset() before state_dict()")
+        return {
+            "physics": {k: self.batch.bind(k).copy() for k in self._PHYSICS_STATE},
+            "info": jax.tree.map(np.array, self.info),
+            "obs": {k: v.copy() for k, v in self.obs.items()},
+            "steps": self.steps.copy(),
+            "episode": {k: v.copy() for k, v in self._episode.items()},
+            "rng": np.asarray(self._rng),
+            "nan_resets": self.nan_resets,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` of a backend built with the same arguments."""
+        phys = state["physics"]
+        if phys["qpos"].shape != self._qpos.shape:
+            raise ValueError(
+                f"state has {phys['qpos'].shape[0]} environments, this backend {self.num_envs}"
+            )
+        for k in self._PHYSICS_STATE:
+            self.batch.bind(k)[...] = phys[k]
+        self.info = jax.tree.map(np.array, state["info"])
+        self.obs = {k: np.array(v) for k, v in state["obs"].items()}
+        self.steps[...] = state["steps"]
+        self._episode = {k: np.array(v) for k, v in state["episode"].items()}
+        self._rng = jax.numpy.asarray(state["rng"])
+        self.nan_resets = int(state["nan_resets"])
+
     def reset(self, keys: jax.Array | None = None) -> dict[str, np.ndarray]:
         """Reset every environment; returns the first observations.
 
@@ -241,6 +278,38 @@ class BatchLocomotion:
             metrics=metrics,
             episode=episode,
         )
+
+    def set_command(self, command: np.ndarray) -> dict[str, np.ndarray]:
+        """Give the environments the velocity command ``command`` for the next step.
+
+        The task resamples commands every ``command.resample_time`` and at every reset; an
+        evaluation that holds a command calls this after each step. It writes the command into
+        the task state and into the current observations' ``command`` segment (both groups:
+        the privileged state starts with the actor's), as :meth:`Locomotion.observe` scales it.
+
+        Args:
+            command: (3,) or (N, 3) commands (vx, vy, yaw rate) in the torso frame
+                [m/s, m/s, rad/s].
+
+        Returns:
+            The updated observations.
+        """
+        if not self.info:
+            raise RuntimeError("call reset() before set_command()")
+        cmd = np.broadcast_to(np.asarray(command, np.float64), (self.num_envs, 3))
+        self.info["command"] = cmd.astype(self.info["command"].dtype)
+        start = 0
+        for seg in self.task.observation_layout():
+            if seg.name == "command":
+                break
+            start += seg.size
+        c = self.task.config.command
+        scale = np.maximum([c.max_speed, c.max_speed, c.max_yaw_rate], 1e-6)
+        for key in ("state", "privileged_state"):
+            obs = np.array(self.obs[key], copy=True)
+            obs[:, start : start + 3] = cmd / scale
+            self.obs[key] = obs
+        return self.obs
 
 
 def _select_rows(ids: np.ndarray, new: np.ndarray, old: np.ndarray) -> np.ndarray:

@@ -155,6 +155,9 @@ class LocomotionConfig:
     """Uniform noise on the initial joint angles [rad]."""
     init_clearance: float = 0.002
     """Height of the lowest foot above the ground at reset [m]; the robot drops onto its feet."""
+    init_yaw: float = math.pi
+    """Initial heading is uniform in [-init_yaw, init_yaw] [rad]; 0 faces +x (up a slope or the
+    steps), as an evaluation on those terrains needs."""
     reward: RewardConfig = field(default_factory=RewardConfig)
     command: CommandConfig = field(default_factory=CommandConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
@@ -438,7 +441,7 @@ class Locomotion:
         fq0 = self.idx.free_qpos_adr
         lift = jnp.max(self.home_feet[:, 2] - feet_z) + cfg.init_clearance
         qpos = qpos.at[fq0 + 2].add(lift)
-        yaw = jax.random.uniform(k_yaw, (), minval=-math.pi, maxval=math.pi)
+        yaw = jax.random.uniform(k_yaw, (), minval=-cfg.init_yaw, maxval=cfg.init_yaw)
         fq = self.idx.free_qpos_adr
         qpos = qpos.at[fq + 3 : fq + 7].set(
             jnp.array([jnp.cos(0.5 * yaw), 0.0, 0.0, jnp.sin(0.5 * yaw)])

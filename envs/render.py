@@ -1,7 +1,8 @@
 """Offscreen rendering of HAntR rollouts to an animated GIF (or MP4), and open-loop demo motions.
 
     python -m envs.render --out out/rollout.gif [--terrain rough] [--seconds 6]
-        [--command 0.2,0,0] [--policy standing|sine|tripod-sine] [--width 480 --height 360]
+        [--command 0.2,0,0] [--policy tripod|tripod-non-adaptive|standing|sine|tripod-sine]
+        [--width 480 --height 360]
         [--fps 25] [--camera free|track] [--seed 0] [--set key=value ...]
 
 runs one environment of the CPU backend (:class:`envs.batch_env.BatchLocomotion`) under a policy,
@@ -18,10 +19,12 @@ Pieces reusable for any policy's rollout, on either backend:
 - :func:`render_rollout` does both (or only the second, given a trajectory or a ``qpos`` array)
   and writes the file with :func:`write_animation`.
 
-Demo motions (:func:`demo_policy`), so that a rollout shows something before any policy is
-trained. They are open-loop foot trajectories around the home pose, turned into actions through
-the numpy inverse kinematics (:func:`hantr_rl.kinematics_np.body_ikt`; ideal orientation straight
-down, so Coxa stays at 0 and the Trochanter yaw swings the foot while Femur and Tibia lift it):
+Policies (:func:`demo_policy`): ``tripod`` (the default) and ``tripod-non-adaptive`` run the
+thesis's seamless tripod gait (:mod:`envs.gait_policy`) in the command's direction; the demo
+motions below show something simpler. They are open-loop foot trajectories around the home
+pose, turned into actions through the numpy inverse kinematics
+(:func:`hantr_rl.kinematics_np.body_ikt`; ideal orientation straight down, so Coxa stays at 0
+and the Trochanter yaw swings the foot while Femur and Tibia lift it):
 
 - ``standing``: zero action, the home pose;
 - ``sine``: all six feet move down and up together, so the torso bobs in place;
@@ -112,6 +115,9 @@ Policy = Callable[[Mapping[str, np.ndarray], float], np.ndarray]
 ignores ``t``; the open-loop demos use only ``t``."""
 
 DEMO_POLICIES: Final = ("standing", "sine", "tripod-sine")
+GAIT_POLICIES: Final = {"tripod": "adaptive", "tripod-non-adaptive": "non_adaptive"}
+"""The thesis's seamless tripod gait (:mod:`hantr_rl.gait`), with Table 6 strike detection or
+without; they send absolute servo goals, so the task runs with ``action_mode="joint_absolute"``."""
 """Names :func:`demo_policy` accepts."""
 
 CAMERA_FREE: Final = "free"
@@ -137,6 +143,44 @@ def _ramp(t: float) -> float:
     """Smoothstep from 0 at ``t = 0`` to 1 at ``t = _RAMP_SECONDS`` (C1, no jerk at either end)."""
     u = min(max(t / _RAMP_SECONDS, 0.0), 1.0)
     return u * u * (3.0 - 2.0 * u)
+
+
+class GaitDemo:
+    """The thesis's tripod gait (:class:`envs.gait_policy.GaitPolicy`) as a render policy.
+
+    Its direction of travel is the command's and its foottip speed is set so that the nominal
+    body speed is the command's planar speed (:meth:`hantr_rl.gait.GaitParams.for_body_speed`).
+
+    Args:
+        task: a task with ``action_mode="joint_absolute"``.
+        num_envs: number of environments.
+        command: (vx, vy, yaw rate) [m/s, m/s, rad/s]; the yaw rate is ignored (the gait
+            does not turn).
+        mode: ``"adaptive"`` or ``"non_adaptive"``.
+    """
+
+    def __init__(
+        self, task: Locomotion, num_envs: int, command: Sequence[float], mode: str
+    ) -> None:
+        from envs.gait_policy import GaitPolicy
+        from hantr_rl.gait import GaitParams
+
+        vx, vy = float(command[0]), float(command[1])
+        if math.hypot(vx, vy) <= 0.0:
+            raise ValueError("the tripod gait needs a non-zero planar command, e.g. 0.15,0,0")
+        params = GaitParams.for_body_speed(
+            math.hypot(vx, vy),
+            mode=mode,
+            direction=math.atan2(vy, vx),
+            control_period=task.config.ctrl_dt,
+        )
+        self.policy = GaitPolicy(task, params, num_envs)
+        self.state = self.policy.init_state()
+
+    def __call__(self, obs: Mapping[str, np.ndarray], t: float) -> np.ndarray:
+        """The gait's (N, 24) servo goals [rad] for the current observations."""
+        action, self.state, _ = self.policy.act(obs["state"], self.state)
+        return action
 
 
 class StandingDemo:
@@ -322,10 +366,12 @@ def demo_policy(
     """The built-in open-loop motion ``name``, one of :data:`DEMO_POLICIES`.
 
     Args:
-        name: ``standing``, ``sine`` (torso bob) or ``tripod-sine`` (stepping visual demo).
+        name: ``standing``, ``sine`` (torso bob), ``tripod-sine`` (stepping visual demo), or
+            a :data:`GAIT_POLICIES` name (the thesis's gait).
         task: the task the actions are for.
         num_envs: number of environments.
-        command: (vx, vy, yaw rate) for ``tripod-sine`` [m/s, m/s, rad/s]; ignored otherwise.
+        command: (vx, vy, yaw rate) for ``tripod-sine`` and the gaits [m/s, m/s, rad/s];
+            ignored otherwise.
         frequency: step or bob frequency [Hz]; ``None`` for the task's ``gait_frequency``.
 
     Raises:
@@ -337,7 +383,9 @@ def demo_policy(
         return BodyBobDemo(task, num_envs, frequency=frequency)
     if name == "tripod-sine":
         return TripodSineDemo(task, num_envs, command, frequency=frequency)
-    raise ValueError(f"unknown demo policy {name!r}; valid: {DEMO_POLICIES}")
+    if name in GAIT_POLICIES:
+        return GaitDemo(task, num_envs, command, GAIT_POLICIES[name])
+    raise ValueError(f"unknown demo policy {name!r}; valid: {DEMO_POLICIES + tuple(GAIT_POLICIES)}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -371,38 +419,6 @@ def torso_displacement(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
     adr = hantr_model.model_indices(model).free_qpos_adr
     pos = np.asarray(qpos)[:, adr : adr + 3]
     return pos - pos[0]
-
-
-def _set_command(env: BatchLocomotion, command: np.ndarray) -> None:
-    """Give every environment the velocity command ``command`` (3,) from now on.
-
-    The task resamples commands every ``command.resample_time``; writing the command before
-    every step keeps it fixed, and the step's observations use it.
-    """
-    env.info["command"] = np.broadcast_to(command, env.info["command"].shape).astype(
-        env.info["command"].dtype
-    )
-
-
-def _patch_first_command(env: BatchLocomotion, command: np.ndarray) -> None:
-    """Put ``command`` into the reset's observations, which carry the command sampled there.
-
-    The observation holds the command over its scale (:meth:`Locomotion.observe`: vx and vy over
-    ``max_speed``, yaw rate over ``max_yaw_rate``), at the ``command`` segment of the layout.
-    """
-    c = env.task.config.command
-    scale = np.maximum(np.array([c.max_speed, c.max_speed, c.max_yaw_rate]), 1e-6)
-    start = 0
-    for seg in env.task.observation_layout():
-        if seg.name == "command":
-            break
-        start += seg.size
-    else:
-        raise RuntimeError("the observation layout has no 'command' segment")
-    for key in ("state", "privileged_state"):  # the privileged state starts with the actor's
-        obs = np.array(env.obs[key], copy=True)
-        obs[:, start : start + 3] = command / scale
-        env.obs[key] = obs
 
 
 def record_rollout(
@@ -452,14 +468,13 @@ def record_rollout(
     qpos_live = env.batch.bind("qpos")
     env.reset(keys)
     if cmd is not None:
-        _set_command(env, cmd)
-        _patch_first_command(env, cmd)
+        env.set_command(cmd)
     rows = [qpos_live[env_index].copy()]
     done_at = None
     for k in range(n_steps):
-        if cmd is not None:
-            _set_command(env, cmd)
         result = env.step(policy(env.obs, k * ctrl_dt))
+        if cmd is not None:  # also over a reset's freshly sampled command
+            env.set_command(cmd)
         if result.done[env_index]:
             done_at = (k + 1) * ctrl_dt
             break
@@ -819,6 +834,8 @@ def _build_config(args: argparse.Namespace) -> LocomotionConfig:
         "randomization.enabled": False,
         "episode_length": max(cfg.episode_length, n_steps),
     }
+    if args.policy in GAIT_POLICIES:
+        base["action_mode"] = "joint_absolute"
     return override(cfg, {**base, **parse_overrides(args.set)})
 
 
@@ -837,7 +854,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=(0.2, 0.0, 0.0),
         help="vx,vy,yaw_rate in the torso frame [m/s, m/s, rad/s]",
     )
-    parser.add_argument("--policy", default="tripod-sine", choices=DEMO_POLICIES)
+    parser.add_argument("--policy", default="tripod", choices=DEMO_POLICIES + tuple(GAIT_POLICIES))
     parser.add_argument("--width", type=int, default=480, help="[px]")
     parser.add_argument("--height", type=int, default=360, help="[px]")
     parser.add_argument("--fps", type=float, default=25.0, help="frames per second")

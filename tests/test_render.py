@@ -129,3 +129,16 @@ def test_write_animation_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     assert [p.name for p in tmp_path.iterdir()] == ["a.gif"]
     with pytest.raises(ValueError, match="unsupported animation format"):
         render.write_animation(frames, tmp_path / "a.avi", fps=10)
+
+
+def test_gait_policy_sends_servo_goals_in_the_limits() -> None:
+    from envs.locomotion import LocomotionConfig
+
+    task = Locomotion(LocomotionConfig(action_mode="joint_absolute"))
+    policy = render.demo_policy("tripod", task, 2, (0.1, 0.05, 0.0))
+    obs = {"state": np.zeros((2, task.observation_size()["state"]), np.float32)}
+    goals = policy(obs, 0.0)
+    assert goals.shape == (2, spec.NUM_JOINTS)
+    assert np.all(goals >= task.goal_lo - 1e-6) and np.all(goals <= task.goal_hi + 1e-6)
+    with pytest.raises(ValueError, match="non-zero planar command"):
+        render.demo_policy("tripod", task, 1, (0.0, 0.0, 0.3))

@@ -1,0 +1,129 @@
+"""Tests of :mod:`experiments.compare`, the learned-vs-tripod benchmark, at a tiny size.
+
+One gait-only run of the command line (two seeds, under a second of walking) checks the report
+files and that the tripod gait moves forward; a hand-built bundle whose network always outputs
+zero (the home pose) checks that the learned controller drives the task through the contract.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from envs.locomotion import Locomotion, LocomotionConfig
+from experiments import compare
+from hantr_rl import export
+from hantr_rl.gait import GaitParams
+
+SPEED = 0.15
+"""Commanded forward speed of the tiny runs [m/s]."""
+MIN_SPEED_FRACTION = 0.3
+"""The tripod gait must reach this fraction of its commanded speed even in a 0.8 s run."""
+STANDING_SPEED = 0.03
+"""A policy that holds the home pose drifts by less than this [m/s]."""
+SUPPORT_SPEED_TOL = 1e-12
+"""Relative agreement of the gait's support speed with the commanded speed."""
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("compare")
+    argv = ["--seeds", "2", "--seconds", "0.8", "--warmup", "0.2", "--speeds", str(SPEED)]
+    argv += ["--terrains", "flat", "--out", str(out), "--nthread", "1"]
+    assert compare.main(argv) == 0
+    return out
+
+
+def test_report_files_and_rows(report: Path) -> None:
+    names = {p.name for p in report.iterdir()}
+    assert {"results.md", "results.csv", "torso_height.png", "compare_speed.png"} <= names
+    assert not [n for n in names if n.endswith(".tmp")]
+    with open(report / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * len(compare.METRICS)  # two gaits, one terrain, one speed
+    speed = {r["controller"]: float(r["mean"]) for r in rows if r["metric"] == "speed"}
+    assert speed["tripod"] > MIN_SPEED_FRACTION * SPEED
+    assert speed["non_adaptive"] > MIN_SPEED_FRACTION * SPEED
+    # The non-adaptive gait has no detector: its strike metrics are n/a, not zeros.
+    recall = {r["controller"]: r["mean"] for r in rows if r["metric"] == "recall"}
+    assert recall["non_adaptive"] == "nan"
+    md = (report / "results.md").read_text()
+    assert "## flat" in md and "0.424" in md  # the thesis's maximum speed beside ours
+
+
+def test_gait_speed_mapping() -> None:
+    for mode in compare.GAIT_MODES.values():
+        for v in (0.05, 0.2, 0.35):
+            p = GaitParams.for_body_speed(v, mode=mode, direction=1.0)
+            assert p.support_speed() == pytest.approx(v, rel=SUPPORT_SPEED_TOL)
+            assert p.mode == mode and p.direction == 1.0
+    with pytest.raises(ValueError, match="must be > 0"):
+        GaitParams.for_body_speed(0.0)
+    with pytest.raises(ValueError, match="stride 0"):
+        GaitParams.for_body_speed(0.1, stride=0.0)
+
+
+def _zero_bundle(path: Path, task: Locomotion) -> Path:
+    """A bundle whose 2-layer network outputs exactly zero: hold the home pose."""
+    n, a = task.observation_size()["state"], task.action_size
+    path.mkdir()
+    c = export.contract(task, "rsl_rl", n, a)
+    c["policy"] = {"numpy": "policy.npz"}
+    (path / "contract.json").write_text(json.dumps(c))
+    rng = np.random.default_rng(0)
+    np.savez(
+        path / "policy.npz",
+        obs_mean=np.zeros(n),
+        obs_std=np.ones(n),
+        W0=rng.normal(size=(n, 8)),
+        b0=np.zeros(8),
+        W1=np.zeros((8, a)),
+        b1=np.zeros(a),
+        activation=np.array("elu"),
+    )
+    return path
+
+
+def test_learned_controller_runs_through_the_contract(tmp_path: Path) -> None:
+    task = Locomotion(LocomotionConfig(use_imu=False))
+    ctrl = compare.LearnedController(_zero_bundle(tmp_path / "bundle", task))
+    base = LocomotionConfig(init_yaw=0.0, episode_length=100)
+    cfg = ctrl.config(base)
+    assert cfg.use_imu is False and cfg.action_mode == "joint"
+    trace = compare.run_batch(ctrl, base, np.full(2, SPEED), 40, seed=1, nthread=1)
+    per = compare.episode_metrics(trace, warmup=10)
+    assert np.all(np.abs(per["speed"]) < STANDING_SPEED)
+    assert np.all(per["falls"] == 0)
+    assert np.all(np.isnan(per["precision"]))  # a policy without a detector
+
+
+def test_contract_mismatch_is_refused(tmp_path: Path) -> None:
+    task = Locomotion(LocomotionConfig(use_imu=False))
+    bundle = compare.LearnedController(_zero_bundle(tmp_path / "bundle", task)).contract
+    with pytest.raises(ValueError, match="observation layout"):
+        compare.check_contract(bundle, Locomotion(LocomotionConfig(use_imu=True)))
+
+
+BUS_SECONDS = 2.0
+"""Walking time of the tiny runtime run on the virtual bus [s] (real time)."""
+GRAVITY_TOL = 0.05
+"""A robot standing on flat ground sees gravity within this of (0, 0, -1) in its torso frame."""
+
+
+def test_runtime_on_the_virtual_bus_walks_and_is_scored() -> None:
+    from envs.virtual_robot import MujocoBackend, VirtualRobot
+    from experiments import compare_bus
+
+    run = compare_bus.run_on_bus("tripod", SPEED, BUS_SECONDS)
+    m = compare_bus.bus_metrics(run, warmup=0.5)
+    assert m["speed"] > MIN_SPEED_FRACTION * SPEED and m["falls"] == 0.0
+    assert run.summary.read_failures == 0 and run.summary.bulk_read
+    # The stand-in IMU of the virtual robot: level torso, gravity straight down.
+    robot = VirtualRobot(MujocoBackend(initial="home"))
+    gyro, gravity = compare_bus.SimImu(robot).read()
+    np.testing.assert_allclose(gravity, [0.0, 0.0, -1.0], atol=GRAVITY_TOL)
+    assert gyro.shape == (3,)
