@@ -46,7 +46,7 @@ from typing import Any, Final, Protocol, TextIO, runtime_checkable
 
 import numpy as np
 
-from hantr_rl import kinematics_np, spec
+from hantr_rl import poses, spec
 
 from . import protocol as p
 from .bus import Bus, BusError, read_schedule
@@ -64,9 +64,6 @@ SIT_RAMP_TIME: Final = 2.0
 READ_BUDGET: Final = 0.6
 """Share of the control period the loop may spend reading servos [-]; the rest is compute,
 the goal SYNC_WRITE and slack for a non-real-time OS (the thesis's reason for its margin)."""
-SIT_LIMIT_CLEARANCE: Final = math.radians(5.0)
-"""Every joint of the sit pose stays this far inside Table 4's limits [rad]."""
-_SIT_SCAN_STEP: Final = 1e-3  # radial resolution of the sit pose search [m]
 FEEDBACK_SPAN: Final = (p.PRESENT_POSITION.address, p.PRESENT_TEMPERATURE.end)
 """Control-table bytes read from each servo each cycle: position, speed, load, voltage,
 temperature (addresses 36..43), so the watchdog and the thermal check see every reading."""
@@ -88,26 +85,15 @@ def sit_pose(sole_height: float = -spec.MOUNT_HEIGHT) -> np.ndarray:
     Each foot's sole is placed ``sole_height`` [m] in R0 (default: as far below the torso
     origin as J0 is above it, above the torso's underside, so the torso rests on the ground),
     radially below its leg (q0 = 0, orientation straight down), at the smallest radius at which
-    every joint stays :data:`SIT_LIMIT_CLEARANCE` inside the cable-safe limits.
+    every joint stays :data:`hantr_rl.poses.SIT_LIMIT_CLEARANCE` inside the cable-safe limits.
 
     Raises:
         ValueError: no such radius exists for ``sole_height``.
     """
-    z = sole_height + spec.FOOTTIP_RADIUS  # E is the foot sphere's centre
-    reach = spec.MOUNT_RADIUS + sum(row.x for row in spec.DH)
-    radii = np.arange(spec.MOUNT_RADIUS, reach, _SIT_SCAN_STEP)
-    targets = np.stack([radii, np.zeros_like(radii), np.full_like(radii, z)], axis=-1)
-    q, status = kinematics_np.leg_ikt(targets, np.array([0.0, 0.0, -1.0]), 0)
-    inside = np.all(
-        (q >= spec.JOINT_LOWER_CABLE_SAFE + SIT_LIMIT_CLEARANCE)
-        & (q <= spec.JOINT_UPPER_CABLE_SAFE - SIT_LIMIT_CLEARANCE),
-        axis=-1,
-    )
-    ok = np.flatnonzero((status == kinematics_np.IKStatus.OK) & inside)
-    if not ok.size:
-        raise ValueError(f"no sit pose keeps the joints inside their limits at z = {z} m")
-    # Leg 0's solution holds for every leg: the legs are the same chain rotated about z.
-    return np.tile(q[ok[0]], spec.NUM_LEGS)
+    q = poses.sit_leg_angles(sole_height)
+    if q is None:
+        raise ValueError(f"no sit pose keeps the joints inside their limits at {sole_height} m")
+    return np.tile(q, spec.NUM_LEGS)
 
 
 # --------------------------------------------------------------------------------------------

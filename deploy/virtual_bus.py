@@ -964,12 +964,10 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the virtual bus until SIGINT or SIGTERM; print the device path first."""
-    ap = build_parser()
-    args = ap.parse_args(argv)
+def faults_from_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> FaultConfig:
+    """The :class:`FaultConfig` of :func:`build_parser`'s fault options; a bad value exits."""
     try:
-        faults = FaultConfig(
+        return FaultConfig(
             corrupt_checksum=args.corrupt_p,
             drop_reply=args.drop_p,
             late_reply=args.late_p,
@@ -980,6 +978,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except ValueError as exc:
         ap.error(str(exc))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the virtual bus until SIGINT or SIGTERM; print the device path first."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    faults = faults_from_args(ap, args)
     vbus = VirtualBus(
         bulk_read=not args.no_bulk_read,
         baud=args.baud,

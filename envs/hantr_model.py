@@ -116,7 +116,7 @@ import mujoco
 import numpy as np
 
 from envs.servo import DEFAULT_SERVO
-from hantr_rl import kinematics_np, spec
+from hantr_rl import kinematics_np, poses, spec
 
 __all__ = [
     "ACTUATORS",
@@ -232,7 +232,7 @@ GROUP_COLLISION: Final = 1
 _TERRAIN_BIT: Final = 1  # terrain contype; robots' conaffinity
 _ROBOT_BIT: Final = 2  # robots' contype; terrain conaffinity. Robot-robot pairs never match.
 
-SIT_LIMIT_CLEARANCE: Final = math.radians(5.0)
+SIT_LIMIT_CLEARANCE: Final = poses.SIT_LIMIT_CLEARANCE
 """Every joint of the ``sit`` pose stays this far inside Table 4's limits [rad]: room for the
 servo's regulating error without pressing on a limit."""
 
@@ -241,8 +241,6 @@ _HFIELD_BASE: Final = 0.05
 falling through, never reached by a standing robot."""
 _HFIELD_MAX_SAMPLES: Final = 2049
 """Largest heightfield side [samples]; 2049^2 floats is 16 MiB, beyond that MJX slows down."""
-_SIT_SCAN_STEP: Final = 1e-3
-"""Radial step of the ``sit`` pose search [m]."""
 
 # --------------------------------------------------------------------------------------------
 # Where Table 2's parts sit: geom kind -> ((part, pieces per leg), ...)
@@ -641,18 +639,7 @@ def sit_joint_angles(options: ModelOptions | None = None, /, **overrides: Any) -
     Table 4 limits.
     """
     opts = _resolve(options, overrides)
-    z = -opts.resolved_torso_half_height + spec.FOOTTIP_RADIUS
-    reach = spec.MOUNT_RADIUS + sum(row.x for row in spec.DH)
-    radii = np.arange(spec.MOUNT_RADIUS, reach, _SIT_SCAN_STEP)
-    targets = np.stack([radii, np.zeros_like(radii), np.full_like(radii, z)], axis=-1)
-    q, status = kinematics_np.leg_ikt(targets, np.array([0.0, 0.0, -1.0]), 0)
-    inside = np.all(
-        (q >= spec.JOINT_LOWER + SIT_LIMIT_CLEARANCE)
-        & (q <= spec.JOINT_UPPER - SIT_LIMIT_CLEARANCE),
-        axis=-1,
-    )
-    ok = np.flatnonzero((status == kinematics_np.IKStatus.OK) & inside)
-    return q[ok[0]] if ok.size else None
+    return poses.sit_leg_angles(-opts.resolved_torso_half_height)
 
 
 def rough_terrain_heights(

@@ -241,18 +241,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the virtual robot until SIGINT or SIGTERM."""
     ap = build_parser()
     args = ap.parse_args(argv)
-    try:
-        faults = vb.FaultConfig(
-            corrupt_checksum=args.corrupt_p,
-            drop_reply=args.drop_p,
-            late_reply=args.late_p,
-            late_by=args.late_ms * 1e-3,
-            missing_ids=args.missing,
-            overheating_ids=args.overheat,
-            overload_ids=args.overload,
-        )
-    except ValueError as exc:
-        ap.error(str(exc))
+    faults = vb.faults_from_args(ap, args)
     robot = VirtualRobot(
         MujocoBackend(initial=args.initial, terrain=args.terrain),
         bulk_read=not args.no_bulk_read,
