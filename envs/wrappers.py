@@ -66,9 +66,12 @@ def wrap_for_brax_training(
     """Wrap one-environment ``env`` (an :class:`envs.mjx_env.MjxLocomotion`) for batched training.
 
     The result takes (B, 2) PRNG keys in ``reset`` and (B, A) actions in ``step``; B is fixed by
-    ``randomization_fn`` when one is given. Layers, inside out: :class:`VmapModelWrapper`
-    (per-environment models), :class:`EpisodeWrapper` (time limit, episode metrics),
-    :class:`FreshResetWrapper` (restart finished environments from a fresh reset).
+    ``randomization_fn`` when one is given. Layers, inside out: :class:`ClipActionWrapper`
+    (actions clipped to [-1, 1], as :class:`RslRlVecEnv` does: a Gaussian policy samples
+    beyond, and the task's reward and observation take the action as given),
+    :class:`VmapModelWrapper` (per-environment models), :class:`EpisodeWrapper` (time limit,
+    episode metrics), :class:`FreshResetWrapper` (restart finished environments from a fresh
+    reset).
 
     Args:
         env: a Brax ``Env`` of one environment whose ``State.info`` holds its PRNG key under
@@ -89,9 +92,26 @@ def wrap_for_brax_training(
                 f"but {type(env.unwrapped).__name__} has no task; pass episode_length explicitly"
             )
         episode_length = task.config.episode_length
+    task = getattr(env.unwrapped, "task", None)
+    absolute = task is not None and task.config.action_mode == "joint_absolute"
+    if not absolute:
+        env = ClipActionWrapper(env)
     env = VmapModelWrapper(env, randomization_fn)
     env = EpisodeWrapper(env, episode_length, action_repeat)
     return FreshResetWrapper(env)
+
+
+class ClipActionWrapper(Wrapper):
+    """Clip actions to [-1, 1] before the environment sees them (not for ``joint_absolute``).
+
+    The task's ``control`` clips the servo goals, but its reward (``action_rate``) and the
+    observation's ``last_action`` take the action as given: an unclipped Gaussian sample would
+    make them unbounded, and differ from the CPU backend's, where :class:`RslRlVecEnv` clips.
+    """
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Step with ``clip(action, -1, 1)``."""
+        return self.env.step(state, jnp.clip(action, -1.0, 1.0))
 
 
 @contextlib.contextmanager

@@ -1,0 +1,128 @@
+"""Export: the bundle's contract comes from the task, and its policy equals the trained one.
+
+Parity: the numpy evaluation of ``policy.npz`` (float64) and the ONNX model (float32, through
+onnxruntime) against the training-time rsl_rl actor (torch, float32) on 1000 observations,
+within ``PARITY_ATOL``. The run is two tiny iterations, enough for the observation normaliser to
+hold non-trivial statistics that the export must fold in.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from envs.locomotion import Locomotion
+from hantr_rl import export, spec
+from hantr_rl.training.config import load_config
+from hantr_rl.training.run import train
+
+PARITY_ATOL = 1e-5
+N_OBS = 1000
+TINY = [
+    "num_envs=4",
+    "iterations=2",
+    "rsl_rl.num_steps_per_env=8",
+    "env.episode_length=12",
+]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("export") / "run"
+    cfg = load_config(None, TINY)
+    train(cfg, run_dir, progress=False)  # export_bundle=True: writes run_dir/bundle
+    return run_dir, cfg
+
+
+@pytest.fixture(scope="module")
+def observations(run):
+    """Observations in the policy's input range: recorded ones, spread around their mean."""
+    _, cfg = run
+    from envs.batch_env import BatchLocomotion
+
+    env = BatchLocomotion(8, cfg.env, seed=5)
+    obs = [env.reset()["state"]]
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        obs.append(env.step(rng.uniform(-1, 1, (8, env.task.action_size))).obs["state"])
+    base = np.concatenate(obs)
+    pick = base[rng.integers(0, len(base), N_OBS)]
+    return (pick + 0.1 * rng.normal(size=pick.shape)).astype(np.float32)
+
+
+def test_bundle_files_and_contract(run):
+    run_dir, cfg = run
+    bundle = run_dir / "bundle"
+    assert sorted(p.name for p in bundle.iterdir()) == sorted(
+        [export.CONTRACT_FILE, export.NUMPY_FILE, export.ONNX_FILE]
+    )
+    doc = json.loads((bundle / export.CONTRACT_FILE).read_text())
+    task = Locomotion(cfg.env)
+    layout = task.observation_layout()
+    assert doc["format"] == "hantr-bundle" and doc["format_version"] == 1
+    assert doc["control_period"] == cfg.env.ctrl_dt
+    assert doc["servo_ids"] == list(spec.SERVO_IDS)
+    np.testing.assert_array_equal(doc["default_pose"], task.home_q.reshape(-1))
+    np.testing.assert_array_equal(doc["joint_lower"], task.goal_lo)
+    np.testing.assert_array_equal(doc["joint_upper"], task.goal_hi)
+    assert doc["observation"]["size"] == task.observation_size()["state"]
+    assert [s["name"] for s in doc["observation"]["segments"]] == [s.name for s in layout]
+    assert [s["scale"] for s in doc["observation"]["segments"]] == [s.scale for s in layout]
+    assert doc["action"] == {
+        "mode": "joint",
+        "size": spec.NUM_JOINTS,
+        "scale": cfg.env.joint_action_scale,
+        "clip": [-1.0, 1.0],
+    }
+    assert doc["command"] == {
+        "max_speed": cfg.env.command.max_speed,
+        "max_yaw_rate": cfg.env.command.max_yaw_rate,
+    }
+    assert doc["gait_phase"] == {"frequency": cfg.env.gait_frequency}
+    assert doc["threshold_model"] is None
+    assert doc["policy"] == {"onnx": "policy.onnx", "numpy": "policy.npz"}
+    assert set(doc["versions"]) >= {"hantr_rl", "python", "torch", "rsl-rl-lib"}
+
+
+def test_numpy_policy_matches_training_policy(run, observations):
+    run_dir, _ = run
+    _, policy, _ = export.training_policy(run_dir)
+    weights = dict(np.load(run_dir / "bundle" / export.NUMPY_FILE))
+    assert str(weights["activation"]) == "elu"
+    assert not np.allclose(weights["obs_mean"], 0.0)  # the normaliser was folded in
+    got = export.mlp_forward(weights, observations)
+    want = policy(observations)
+    assert got.shape == (N_OBS, spec.NUM_JOINTS)
+    np.testing.assert_allclose(got, want, atol=PARITY_ATOL, rtol=0)
+
+
+def test_onnx_policy_matches_training_policy(run, observations):
+    ort = pytest.importorskip("onnxruntime")
+    run_dir, _ = run
+    _, policy, weights = export.training_policy(run_dir)
+    sess = ort.InferenceSession(str(run_dir / "bundle" / export.ONNX_FILE))
+    assert [i.name for i in sess.get_inputs()] == ["obs"]
+    assert [o.name for o in sess.get_outputs()] == ["actions"]
+    got = sess.run(["actions"], {"obs": observations})[0]
+    np.testing.assert_allclose(got, policy(observations), atol=PARITY_ATOL, rtol=0)
+    # The helper-API builder (used for Brax runs) computes the same function.
+    pytest.importorskip("onnx")
+    path = run_dir.parent / "helper.onnx"
+    export.onnx_from_weights(weights, path)
+    got = ort.InferenceSession(str(path)).run(["actions"], {"obs": observations})[0]
+    np.testing.assert_allclose(got, policy(observations), atol=PARITY_ATOL, rtol=0)
+
+
+def test_export_is_atomic_and_refuses_to_overwrite(run, tmp_path):
+    run_dir, _ = run
+    out = tmp_path / "b"
+    export.export_run(run_dir, out)
+    with pytest.raises(FileExistsError):
+        export.export_run(run_dir, out)
+    before = (out / export.NUMPY_FILE).read_bytes()
+    assert export.main([str(run_dir), "--out", str(out), "--overwrite"]) == 0
+    assert (out / export.NUMPY_FILE).read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b"]  # no temporary directories left
+    assert export.main([str(tmp_path / "not_a_run")]) == 2

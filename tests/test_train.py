@@ -1,0 +1,271 @@
+"""Training: configuration errors, learning with both PPOs, exact resume, NaN-reset logging.
+
+Learning is asserted on a task whose reward is the action-rate penalty alone
+(``LEARN_OVERRIDES``): the policy controls that reward directly (it can hold its clipped action
+still), so a few PPO iterations improve the mean per-step reward of the training rollouts by
+far more than its rollout-to-rollout noise. A broken update (wrong sign, stale storage, no
+optimizer step) leaves it at the random policy's level.
+
+The Brax test trains on two forced host devices in a subprocess (Brax pmaps over them), then
+exports the run and checks the bundle against Brax's own policy. Compiling MJX and the Brax
+training epoch on this 2-core CPU is the slow part (minutes); the subprocess uses a persistent
+JAX compilation cache under pytest's cache directory, so later runs skip most of it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import train as train_cli
+from hantr_rl.config import ConfigError
+from hantr_rl.training.config import TrainConfig, load_config
+from hantr_rl.training.run import checkpoints, load_run_config, train
+
+REPO = Path(__file__).resolve().parents[1]
+
+_ONLY_ACTION_RATE = [
+    f"env.reward.scales.{k}=0"
+    for k in (
+        "tracking_lin_vel",
+        "tracking_ang_vel",
+        "lin_vel_z",
+        "ang_vel_xy",
+        "orientation",
+        "height",
+        "torques",
+        "joint_limits",
+        "feet_slip",
+        "termination",
+    )
+]
+LEARN_OVERRIDES = [
+    *_ONLY_ACTION_RATE,
+    "policy.obs_normalization=false",
+    "export_bundle=false",
+    "save_interval=100",
+]
+RSL_LEARN = [
+    *LEARN_OVERRIDES,
+    "num_envs=32",
+    "iterations=8",
+    "rsl_rl.num_steps_per_env=16",
+    "rsl_rl.entropy_coef=0.0",
+    "rsl_rl.schedule=fixed",
+    "rsl_rl.learning_rate=0.01",
+    "rsl_rl.init_at_random_ep_len=false",
+]
+BRAX_LEARN = [
+    *LEARN_OVERRIDES,
+    "algorithm=brax",
+    "backend=mjx",
+    "num_envs=8",
+    "iterations=14",
+    "env.episode_length=10",
+    "brax.batch_size=8",
+    "brax.num_minibatches=2",
+    "brax.unroll_length=10",
+    "brax.entropy_cost=0.0",
+    "brax.learning_rate=0.01",
+]
+LEARN_MARGIN = 0.03
+"""Required rise of the mean per-step reward [reward units]; the random policy's is ~ -0.24."""
+TINY = [
+    "num_envs=4",
+    "iterations=3",
+    "save_interval=1",
+    "rsl_rl.num_steps_per_env=8",
+    "env.episode_length=12",
+    "export_bundle=false",
+]
+BRAX_PARITY_ATOL = 1e-5
+BRAX_TRAINED_ATOL = 1e-4
+BRAX_TRAINED_RTOL = 1e-6
+"""Brax's policy computes in float32: the action-rate task's trained policy saturates the clip
+with means of order 10 to 1000, where float32 rounding alone reaches ~3e-5 absolute on outputs
+near 1 (cancellation of large hidden activations) and ~3e-7 relative on the large ones
+(measured); the initial network is held to ``BRAX_PARITY_ATOL``."""
+
+
+def _run(cfg: TrainConfig, run_dir: Path, **kw) -> list[dict[str, float]]:
+    history: list[dict[str, float]] = []
+    train(cfg, run_dir, progress=False, on_iteration=lambda i, m: history.append(m), **kw)
+    return history
+
+
+# ------------------------------------------------------------------------------- config
+def test_config_defaults_and_overrides(tmp_path):
+    cfg = load_config(REPO / "configs" / "default.yaml")
+    assert cfg.algorithm == "rsl_rl" and cfg.backend == "cpu"
+    path = tmp_path / "c.yaml"
+    path.write_text("num_envs: 16\nenv:\n  terrain: rough\n")
+    cfg = load_config(path, ["env.command.max_speed=0.2", "policy.actor_hidden=[64, 64]"])
+    assert cfg.num_envs == 16 and cfg.env.terrain == "rough"
+    assert cfg.env.command.max_speed == 0.2 and cfg.policy.actor_hidden == (64, 64)
+    for name in ("brax_mjx.yaml", "rough.yaml"):
+        load_config(REPO / "configs" / name)
+
+
+def test_config_errors(tmp_path, capsys):
+    with pytest.raises(ConfigError, match=r"unknown config key.*valid keys.*num_envs"):
+        load_config(None, ["num_env=3"])
+    with pytest.raises(ConfigError, match=r"unknown config key.*'rsl_rl'.*learning_rate"):
+        load_config(None, ["rsl_rl.lr=3"])
+    with pytest.raises(ConfigError, match="expected an integer"):
+        load_config(None, ["num_envs=many"])
+    with pytest.raises(ConfigError, match=r"runs on backend=mjx"):
+        load_config(None, ["algorithm=brax"])
+    with pytest.raises(ConfigError, match="multiple of num_envs"):
+        load_config(None, ["algorithm=brax", "backend=mjx", "num_envs=48"])
+    with pytest.raises(ConfigError, match="joint_absolute"):
+        load_config(None, ["env.action_mode=joint_absolute"])
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.yaml")
+    assert train_cli.main(["iterations=-1"]) == 2
+    assert "iterations" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------- rsl_rl
+@pytest.fixture(scope="module")
+def rsl_learning(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("rsl_learn")
+    return run_dir, _run(load_config(None, RSL_LEARN), run_dir)
+
+
+def test_rsl_rl_learns(rsl_learning):
+    run_dir, hist = rsl_learning
+    rewards = [h["step_reward"] for h in hist]
+    assert len(rewards) == 8
+    assert np.mean(rewards[-2:]) > rewards[0] + LEARN_MARGIN, rewards
+    # The run directory: resolved config, checkpoints, TensorBoard events with the NaN guard.
+    assert load_run_config(run_dir) == load_config(None, RSL_LEARN)
+    assert [k for k, _ in checkpoints(run_dir)] == [1, 8]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ea = EventAccumulator(str(run_dir))
+    ea.Reload()
+    tags = ea.Tags()["scalars"]
+    assert "Diagnostics/nan_resets" in tags and "Diagnostics/nan_resets_total" in tags
+    assert len(ea.Scalars("Diagnostics/nan_resets")) == 8
+    assert "Train/mean_step_reward" in tags
+
+
+def test_rsl_rl_resume_is_exact(tmp_path):
+    cfg = load_config(None, TINY)
+    full, part = tmp_path / "full", tmp_path / "part"
+    h_full = _run(cfg, full)
+    _run(load_config(None, [*TINY, "iterations=2"]), part)
+    with pytest.raises(ConfigError, match="only iterations"):
+        train(resume=part, resume_overrides=["num_envs=8"], progress=False)
+    h_part = []
+    train(
+        resume=part,
+        resume_overrides=["iterations=3"],
+        progress=False,
+        on_iteration=lambda i, m: h_part.append((i, m)),
+    )
+    assert [i for i, _ in h_part] == [2]  # continues at the third iteration, no repeat
+    assert h_part[0][1]["step_reward"] == h_full[2]["step_reward"]
+    a = torch.load(full / "checkpoints" / "model_3.pt", weights_only=False)
+    b = torch.load(part / "checkpoints" / "model_3.pt", weights_only=False)
+    assert a["iter"] == b["iter"] == 3
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name, t in a[key].items():
+            assert torch.equal(t, b[key][name]), (key, name)
+    sa, sb = a["optimizer_state_dict"]["state"], b["optimizer_state_dict"]["state"]
+    for k in sa:
+        for name in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(sa[k][name], sb[k][name])
+    np.testing.assert_array_equal(
+        a["env_state"]["physics"]["qpos"], b["env_state"]["physics"]["qpos"]
+    )
+    np.testing.assert_array_equal(a["env_state"]["obs"]["state"], b["env_state"]["obs"]["state"])
+    assert torch.equal(a["torch_rng"], b["torch_rng"])
+
+
+# ------------------------------------------------------------------------------- brax
+_BRAX_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    from hantr_rl.training.config import load_config
+    from hantr_rl.training.run import train
+    run_dir, overrides = sys.argv[1], sys.argv[2:]
+    hist, resumed = [], []
+    cfg = load_config(None, overrides)
+    train(cfg, run_dir, progress=False, on_iteration=lambda i, m: hist.append(m))
+    # Warm-start resume: two more iterations from the latest parameters.
+    train(resume=run_dir, resume_overrides=[f"iterations={cfg.iterations + 2}"],
+          progress=False, on_iteration=lambda i, m: resumed.append(i))
+    with open(run_dir + "/test_result.json", "w") as f:
+        json.dump({"devices": jax.local_device_count(), "history": hist,
+                   "resumed": resumed}, f)
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def brax_two_devices(tmp_path_factory, request):
+    run_dir = tmp_path_factory.mktemp("brax") / "run"
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    env["JAX_COMPILATION_CACHE_DIR"] = str(request.config.cache.mkdir("jax-cache"))
+    proc = subprocess.run(
+        [sys.executable, "-c", _BRAX_SCRIPT, str(run_dir), *BRAX_LEARN],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return run_dir, json.loads((run_dir / "test_result.json").read_text())
+
+
+def test_brax_learns_on_two_devices(brax_two_devices):
+    run_dir, result = brax_two_devices
+    assert result["devices"] == 2
+    rewards = [h["reward"] / h["ep_len"] for h in result["history"] if "reward" in h]
+    assert len(rewards) >= 8, result["history"]
+    assert np.mean(rewards[-2:]) > rewards[0] + LEARN_MARGIN, rewards
+    assert all(h["nan"] == 0 for h in result["history"] if "nan" in h)
+    assert [k for k, _ in checkpoints(run_dir)] == list(range(17))
+    assert result["resumed"] == [14, 15]  # the resumed run counts on from the checkpoint
+
+
+def _check_brax_bundle(run_dir: Path, out: Path, atol: float, rtol: float = 0.0) -> None:
+    from hantr_rl import export
+
+    export.export_run(run_dir, out)
+    _, policy, _ = export.training_policy(run_dir)
+    weights = dict(np.load(out / export.NUMPY_FILE))
+    obs = np.random.default_rng(1).normal(size=(1000, weights["W0"].shape[0])).astype(np.float32)
+    want = policy(obs)
+    np.testing.assert_allclose(export.mlp_forward(weights, obs), want, atol=atol, rtol=rtol)
+    ort = pytest.importorskip("onnxruntime")
+    sess = ort.InferenceSession(str(out / export.ONNX_FILE))
+    np.testing.assert_allclose(sess.run(["actions"], {"obs": obs})[0], want, atol=atol, rtol=rtol)
+
+
+def test_brax_bundle_matches_brax_policy(brax_two_devices, tmp_path):
+    run_dir, _ = brax_two_devices
+    # The network as initialised (weights of the usual scale): the bundle's tolerance.
+    first = tmp_path / "first"
+    (first / "checkpoints").mkdir(parents=True)
+    shutil.copy(run_dir / "config.yaml", first / "config.yaml")
+    shutil.copy(run_dir / "checkpoints" / "params_0.pkl", first / "checkpoints")
+    _check_brax_bundle(first, tmp_path / "bundle0", BRAX_PARITY_ATOL)
+    # The trained one: see BRAX_TRAINED_ATOL.
+    _check_brax_bundle(run_dir, tmp_path / "bundle", BRAX_TRAINED_ATOL, BRAX_TRAINED_RTOL)
