@@ -90,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--direction", type=float, default=0.0, help="tripod gait direction of travel [deg]"
     )
+    ap.add_argument(
+        "--thresholds",
+        help="tripod gait: learned strike thresholds (threshold_model.npz) instead of Table 6",
+    )
     ap.add_argument("--no-bulk-read", action="store_true", help="never use BULK_READ")
     ap.add_argument(
         "--usb-latency-ms",
@@ -124,7 +128,12 @@ def _controller(args: argparse.Namespace, rate: float | None) -> tuple[Controlle
         params = gait_np.GaitParams(
             direction=math.radians(args.direction), control_period=1.0 / rate
         )
-        return TripodGaitController(params), rate
+        model = None
+        if args.thresholds is not None:
+            from hantr_rl.thresholds import ThresholdModel
+
+            model = ThresholdModel.load(args.thresholds)
+        return TripodGaitController(params, model), rate
     pose = sit_pose() if args.pose == "sit" else home_pose()
     return HoldPose(pose, name=f"pose_{args.pose}"), rate
 
@@ -161,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             dry_run=args.dry_run,
             use_bulk_read=False if args.no_bulk_read else None,
         )
-    except (ValueError, ImportError) as exc:
+    except (ValueError, ImportError, FileNotFoundError) as exc:
         print(f"hantr-deploy: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:

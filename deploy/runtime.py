@@ -409,7 +409,7 @@ class SwayController:
 
 
 class TripodGaitController:
-    """The thesis's seamless tripod gait with fixed-threshold strike detection (thesis 4.2.2).
+    """The thesis's seamless tripod gait with strike detection (thesis 4.2.2).
 
     An adapter of :mod:`hantr_rl.gait_np` (numpy, no jax). ``home`` is the gait's first goal,
     the feet on their nominal footprints.
@@ -417,17 +417,22 @@ class TripodGaitController:
     Args:
         params: gait parameters (a ``hantr_rl.gait_np.GaitParams``); default: travel along R0
             x at the runtime's period.
+        threshold_model: learned strike thresholds (a ``hantr_rl.thresholds.ThresholdModel``,
+            e.g. loaded from ``threshold_model.npz``) evaluated every cycle from the readings;
+            ``None`` for Table 6's fixed thresholds.
     """
 
     name = "tripod"
 
-    def __init__(self, params: Any = None) -> None:
+    def __init__(self, params: Any = None, threshold_model: Any = None) -> None:
         from hantr_rl import gait_np  # Imported here: the runtime also runs without the gait.
 
         self._gait = gait_np
         self.params = params if params is not None else gait_np.GaitParams()
         self._arrays = gait_np.arrays(self.params)
         self._state = gait_np.init_state(self._arrays)
+        self.threshold_model = threshold_model
+        self._previous: np.ndarray | None = None
         self.last_info: dict[str, Any] = {}
 
     @property
@@ -438,11 +443,30 @@ class TripodGaitController:
     def reset(self, present_q: np.ndarray) -> None:
         """Start the first stride from the nominal footprints."""
         self._state = self._gait.init_state(self._arrays)
+        self._previous = None
+
+    def _thresholds(self, present_ticks: np.ndarray, period: float) -> np.ndarray | None:
+        if self.threshold_model is None:
+            return None
+        from hantr_rl import thresholds
+
+        previous = present_ticks if self._previous is None else self._previous
+        self._previous = np.array(present_ticks, dtype=float)
+        feats = thresholds.leg_features(
+            self.params.foottip_speed,
+            present_ticks,
+            previous,
+            period,
+            np.asarray(self._gait.target_heights(self._arrays, self._state)),
+        )
+        return self.threshold_model.threshold(feats)
 
     def act(self, inp: ControlInput) -> np.ndarray:
         """One gait period from the present and last goal ticks."""
+        present = inp.reading.present_ticks
+        thr = self._thresholds(present, inp.period)
         self._state, q_goal, self.last_info = self._gait.step(
-            self._arrays, self._state, inp.reading.present_ticks, inp.goal_ticks
+            self._arrays, self._state, present, inp.goal_ticks, thr
         )
         return np.asarray(q_goal, dtype=float)
 

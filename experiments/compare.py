@@ -35,6 +35,7 @@ import csv
 import dataclasses
 import io
 import math
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +47,7 @@ from envs.batch_env import BatchLocomotion
 from envs.gait_policy import GaitPolicy, privileged_slices
 from envs.locomotion import CommandConfig, Locomotion, LocomotionConfig
 from experiments import _report
-from hantr_rl import metrics, spec
+from hantr_rl import gait, metrics, spec
 from hantr_rl.gait import GaitParams
 
 TERRAINS: dict[str, dict[str, Any]] = {
@@ -112,13 +113,21 @@ class Controller:
 
 
 class GaitController(Controller):
-    """The thesis's tripod gait (:class:`envs.gait_policy.GaitPolicy`) in one of its modes."""
+    """The thesis's tripod gait (:class:`envs.gait_policy.GaitPolicy`) in one of its modes.
 
-    def __init__(self, name: str) -> None:
+    Args:
+        name: a :data:`GAIT_MODES` name.
+        threshold_model: adaptive strike thresholds (:class:`hantr_rl.thresholds.ThresholdModel`)
+            instead of Table 6's, evaluated in numpy each period as the runtime would.
+    """
+
+    def __init__(self, name: str, threshold_model: Any = None) -> None:
         self.name = name
-        self.mode = GAIT_MODES[name]
+        self.mode = GAIT_MODES["tripod" if threshold_model is not None else name]
+        self.threshold_model = threshold_model
         self.policy: GaitPolicy | None = None
         self.state: Any = None
+        self.previous: np.ndarray | None = None
 
     def config(self, base: LocomotionConfig) -> LocomotionConfig:
         """The gait sends absolute servo goals."""
@@ -132,10 +141,34 @@ class GaitController(Controller):
         ]
         self.policy = GaitPolicy(env.task, params, env.num_envs)
         self.state = self.policy.init_state()
+        self.foottip_speeds = np.array([p.foottip_speed for p in params])
+        self.dt = dt
+        self.previous = None
+        self.fresh = np.ones(env.num_envs, bool)
+
+    def _thresholds(self, obs_state: np.ndarray) -> np.ndarray | None:
+        """Per-leg thresholds of the model (N, 6) [ticks], or ``None`` for Table 6."""
+        if self.threshold_model is None:
+            return None
+        from hantr_rl import thresholds
+
+        present, _ = self.policy.decode_ticks(np.asarray(obs_state, np.float64), np)
+        previous = present if self.previous is None else self.previous
+        previous = np.where(self.fresh[:, None], present, previous)  # no reading before a reset
+        self.previous, self.fresh = present, np.zeros_like(self.fresh)
+        feats = thresholds.leg_features(
+            self.foottip_speeds,
+            present,
+            previous,
+            self.dt,
+            np.asarray(gait.target_heights(self.policy.arrays, self.state)),
+        )
+        return self.threshold_model.threshold(feats)
 
     def act(self, obs: dict[str, np.ndarray]) -> StepOut:
         """One gait step for every environment."""
-        action, self.state, info = self.policy.act(obs["state"], self.state)
+        thr = self._thresholds(obs["state"])
+        action, self.state, info = self.policy.act(obs["state"], self.state, None, thr)
         if self.mode != "adaptive":  # no detector: its strike metrics are n/a, not zeros
             return StepOut(action)
         return StepOut(action, info["strike"].astype(bool), info["swinging"].astype(bool))
@@ -143,6 +176,7 @@ class GaitController(Controller):
     def restart(self, done: np.ndarray) -> None:
         """Restart the gait of reset environments."""
         self.state = self.policy.reset_where(self.state, done)
+        self.fresh = self.fresh | done
 
 
 class LearnedController(Controller):
@@ -510,6 +544,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         prog="python -m experiments.compare", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--bundle", help="exported policy bundle (omit to compare the gaits only)")
+    ap.add_argument(
+        "--thresholds",
+        help="learned strike thresholds (threshold_model.npz of experiments.thresholds): adds "
+        "the tripod gait with them as 'tripod_learned_thr'",
+    )
     ap.add_argument("--seeds", type=int, default=32, help="randomised robots per cell")
     ap.add_argument("--seconds", type=float, default=20.0, help="episode length [s]")
     ap.add_argument("--warmup", type=float, default=1.0, help="ignored start of an episode [s]")
@@ -518,12 +557,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0, help="seed of the robots' randomisation")
     ap.add_argument("--nthread", type=int, default=0, help="mujoco.batch threads (0: all)")
     ap.add_argument("--out", help="output folder (default out/experiments/compare)")
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = ap.parse_args(argv)
     if args.seeds < 2:
         ap.error("--seeds must be >= 2 for a confidence interval")
     if not args.seconds > args.warmup >= 0:
         ap.error("need --seconds > --warmup >= 0")
-    args.command_line = "python -m experiments.compare " + " ".join(argv or [])
+    args.command_line = "python -m experiments.compare " + " ".join(argv)
     return args
 
 
@@ -534,6 +574,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     out = _report.out_dir("compare", args.out)
     controllers: list[Controller] = [GaitController("tripod"), GaitController("non_adaptive")]
+    if args.thresholds:
+        from hantr_rl.thresholds import ThresholdModel
+
+        model = ThresholdModel.load(args.thresholds)
+        controllers.insert(1, GaitController("tripod_learned_thr", model))
     if args.bundle:
         controllers.insert(0, LearnedController(args.bundle))
     speeds = np.repeat(np.asarray(args.speeds), args.seeds)

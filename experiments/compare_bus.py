@@ -26,6 +26,7 @@ import csv
 import dataclasses
 import io
 import math
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -174,6 +175,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--warmup", type=float, default=1.0, help="ignored start of a run [s]")
     ap.add_argument("--speed", type=float, default=0.15, help="forward command [m/s]")
     ap.add_argument("--out", help="output folder (default out/experiments/compare_bus)")
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = ap.parse_args(argv)
     if args.repeats < 1 or not args.seconds > args.warmup >= 0 or not args.speed > 0:
         ap.error("need --repeats >= 1, --seconds > --warmup >= 0 and --speed > 0")
@@ -228,7 +230,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     md = (
         "# Through the runtime on the virtual bus\n\n"
-        f"`python -m experiments.compare_bus {' '.join(argv or [])}`: {args.repeats} runs of "
+        f"`python -m experiments.compare_bus {' '.join(argv)}`: {args.repeats} runs of "
         f"{args.seconds:g} s per controller at {args.speed:g} m/s forward, metrics after "
         f"{args.warmup:g} s. *sim*: the batch simulator, nominal robot (mean of {args.repeats} "
         "seeds); *bus*: the robot's runtime over Protocol 1.0 on the MuJoCo virtual robot "

@@ -127,3 +127,35 @@ def test_runtime_on_the_virtual_bus_walks_and_is_scored() -> None:
     gyro, gravity = compare_bus.SimImu(robot).read()
     np.testing.assert_allclose(gravity, [0.0, 0.0, -1.0], atol=GRAVITY_TOL)
     assert gyro.shape == (3,)
+
+
+def test_thresholds_experiment_fits_scores_and_saves(tmp_path: Path) -> None:
+    from experiments import thresholds as exp
+    from hantr_rl import thresholds as th
+
+    argv = ["--speeds", "0.3", "--terrains", "flat", "--directions", "2", "--seconds", "2"]
+    assert exp.main([*argv, "--fit-steps", "50", "--out", str(tmp_path)]) == 0
+    model = th.ThresholdModel.load(tmp_path / "threshold_model.npz")
+    assert model.weights.shape == (th.NUM_FEATURES,)
+    with open(tmp_path / "results.csv") as f:
+        rows = {r["threshold"]: r for r in csv.DictReader(f)}
+    assert set(rows) == {"Table 6", "learned"}
+    # Both detectors were scored on the same held-out descents.
+    assert float(rows["learned"]["detections"]) >= 1
+    assert (tmp_path / "thresholds.png").is_file() and (tmp_path / "report.md").is_file()
+
+
+def test_constant_learned_thresholds_reproduce_table6() -> None:
+    from hantr_rl import thresholds as th
+    from hantr_rl.gait import table6_threshold
+
+    base = LocomotionConfig(init_yaw=0.0, episode_length=100)
+    speeds = np.full(2, SPEED)
+    fixed = compare.run_batch(compare.GaitController("tripod"), base, speeds, 60, seed=2)
+    foottip = GaitParams.for_body_speed(SPEED).foottip_speed
+    model = th.ThresholdModel.constant(table6_threshold(foottip))
+    learned = compare.run_batch(
+        compare.GaitController("tripod_learned_thr", model), base, speeds, 60, seed=2
+    )
+    np.testing.assert_array_equal(learned.detected, fixed.detected)
+    np.testing.assert_allclose(learned.torso_xy, fixed.torso_xy, atol=1e-9)

@@ -467,3 +467,32 @@ def test_controller_exception_still_sits_down_and_powers_off(rig: Any) -> None:
     assert rt.summary.stop_reason.startswith("ZeroDivisionError")
     np.testing.assert_allclose(positions(vbus), sit_pose(), atol=POSE_TOL)
     assert all(vbus.peek(i, p.TORQUE_ENABLE) == 0 for i in spec.SERVO_IDS)
+
+
+def test_tripod_controller_with_constant_learned_thresholds_equals_table6() -> None:
+    from deploy.runtime import ControlInput, Reading, TripodGaitController
+    from hantr_rl import gait_np
+    from hantr_rl import thresholds as th
+
+    params = gait_np.GaitParams(foottip_speed=0.3)
+    fixed = TripodGaitController(params)
+    learned = TripodGaitController(
+        params, th.ThresholdModel.constant(params.resolved_threshold_ticks)
+    )
+    rng = np.random.default_rng(0)
+    goal = spec.rad_to_ticks(fixed.home).astype(np.int64)
+    for c in (fixed, learned):
+        c.reset(fixed.home)
+    for k in range(120):
+        # Readings lagging the goals, with a burst of large errors as a strike would give.
+        lag = rng.integers(-8, 9, spec.NUM_JOINTS) + (60 if 40 <= k < 44 else 0)
+        present = (goal - lag).astype(float)
+        zero = np.zeros(spec.NUM_JOINTS)
+        reading = Reading(k * 0.02, present, zero, zero, zero, zero, np.ones(24, bool), zero)
+        inp = ControlInput(
+            t=k * 0.02, period=0.02, reading=reading, goal_ticks=goal, command=np.zeros(3)
+        )
+        q_fixed, q_learned = fixed.act(inp), learned.act(inp)
+        np.testing.assert_allclose(q_learned, q_fixed, atol=1e-12)
+        goal = spec.rad_to_ticks(q_fixed).astype(np.int64)
+    assert learned.last_info["threshold_ticks"].shape == (spec.NUM_LEGS,)
