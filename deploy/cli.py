@@ -44,7 +44,8 @@ from .safety import SafetyLimits
 EXIT_OK, EXIT_SAFETY, EXIT_USAGE = 0, 1, 2
 
 
-def _command(text: str) -> tuple[float, float, float]:
+def parse_command(text: str) -> tuple[float, float, float]:
+    """``"vx,vy,yaw"`` -> a velocity command [m/s, m/s, rad/s] (an argparse ``type``)."""
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
@@ -83,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--baud", type=int, default=p.DEFAULT_BAUD, help="bus speed [bit/s]")
     ap.add_argument(
         "--command",
-        type=_command,
+        type=parse_command,
         default=(0.0, 0.0, 0.0),
         help="policy velocity command vx,vy,yaw [m/s, m/s, rad/s]",
     )

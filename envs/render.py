@@ -82,6 +82,7 @@ from typing import Any, Final  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from deploy.cli import parse_command  # noqa: E402
 from envs import hantr_model  # noqa: E402
 from envs.batch_env import BatchLocomotion  # noqa: E402
 from envs.locomotion import Locomotion, LocomotionConfig, default_config  # noqa: E402
@@ -812,18 +813,6 @@ EXIT_NO_GL: Final = 3
 """Exit status of the command line when no offscreen OpenGL context can be made."""
 
 
-def _parse_command(text: str) -> tuple[float, float, float]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise argparse.ArgumentTypeError(
-            f"--command must be three numbers vx,vy,yaw_rate, e.g. 0.2,0,0; got {text!r}"
-        )
-    return values  # type: ignore[return-value]
-
-
 def _build_config(args: argparse.Namespace) -> LocomotionConfig:
     """The task for the CLI: the default, the nominal robot, episodes covering the rollout."""
     cfg = default_config()
@@ -850,7 +839,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=6.0, help="rollout length [s]")
     parser.add_argument(
         "--command",
-        type=_parse_command,
+        type=parse_command,
         default=(0.2, 0.0, 0.0),
         help="vx,vy,yaw_rate in the torso frame [m/s, m/s, rad/s]",
     )
