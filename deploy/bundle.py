@@ -6,9 +6,10 @@ A bundle is a directory written by :mod:`hantr_rl.export`:
   "versions", "control_period" [s], "servo_ids" (24, the joint order of observations and
   actions), "default_pose" (24 [rad], the home pose: offset of ``joint_ticks`` and of joint
   actions), "joint_lower", "joint_upper" (24 [rad]), "observation": {"size", "segments": [{"name",
-  "size", "scale", "description"}]}, "action": {"mode": "joint" | "foottip" | "joint_absolute",
-  "size", "scale", "clip"}, "command": {"max_speed" [m/s], "max_yaw_rate" [rad/s]},
-  "gait_phase": {"frequency" [Hz]}, "threshold_model", "policy": {"onnx", "numpy"}}``;
+  "size", "scale", "description"}]}, "action": {"mode": "joint" | "foottip" | "residual" |
+  "joint_absolute", "size", "scale", "clip"}, "command": {"max_speed" [m/s], "max_yaw_rate"
+  [rad/s]}, "gait_phase": {"frequency" [Hz]}, "gait" (``residual`` only: the tripod gait's
+  ``GaitParams`` fields, SI units), "threshold_model", "policy": {"onnx", "numpy"}}``;
 * ``policy.npz``: the actor MLP with the observation normalisation folded in: ``obs_mean``,
   ``obs_std``, ``W0, b0, W1, b1, ...`` (``W`` shaped (in, out)) and ``activation`` ("elu",
   "tanh" or "relu"); the last layer is linear and gives the action mean;
@@ -18,8 +19,10 @@ A bundle is a directory written by :mod:`hantr_rl.export`:
 ``envs.locomotion.Locomotion.observe`` does, segment by segment and by the contract's names and
 scales: ``joint_ticks = (present - home_ticks) * scale``, ``regulating_error = (goal - present) *
 scale``, ``last_action``, ``command / (max_speed, max_speed, max_yaw_rate)``, ``gait_phase =
-(sin, cos)`` of a clock advanced ``2 pi f dt`` before each observation, and ``gyro``/``gravity``
-only from an IMU source. An unknown segment, format or version is an error that says what to fix.
+(sin, cos)`` of a clock advanced ``2 pi f dt`` before each observation, ``gait_feet`` and
+``gait_swing`` (``residual`` policies: the tripod gait's targets, run by :mod:`hantr_rl.gait_np`
+on the same readings), and ``gyro``/``gravity`` only from an IMU source. An unknown segment,
+format or version is an error that says what to fix.
 
 :class:`PolicyController` runs a bundle as a :class:`deploy.runtime.Controller`; the policy is
 evaluated with onnxruntime when importable, else with :class:`NumpyPolicy`.
@@ -44,7 +47,9 @@ from .runtime import ControlInput
 
 FORMAT: Final = "hantr-bundle"
 SUPPORTED_VERSIONS: Final = (1,)
-ACTION_MODES: Final = ("joint", "foottip", "joint_absolute")
+ACTION_MODES: Final = ("joint", "foottip", "residual", "joint_absolute")
+FOOT_ACTION_MODES: Final = ("foottip", "residual")
+"""Action modes whose actions are foottip offsets (18) through the IKT."""
 ACTIVATIONS: Final[dict[str, Callable[[np.ndarray], np.ndarray]]] = {
     "elu": lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, 0.0))),
     "tanh": np.tanh,
@@ -56,9 +61,13 @@ KNOWN_SEGMENTS: Final = (
     "last_action",
     "command",
     "gait_phase",
+    "gait_feet",
+    "gait_swing",
     "gyro",
     "gravity",
 )
+GAIT_SEGMENTS: Final = ("gait_feet", "gait_swing")
+"""Segments only a ``residual`` policy's gait can fill."""
 IMU_SEGMENTS: Final = ("gyro", "gravity")
 _COMMAND_SCALE_FLOOR: Final = 1e-6  # as the environment: a zero max speed must not divide by 0
 FOOT_ORIENTATION: Final = (0.0, 0.0, -1.0)
@@ -98,7 +107,10 @@ class Contract:
     max_speed: float
     max_yaw_rate: float
     gait_frequency: float
-    threshold_model: Any
+    gait: Any
+    """``residual`` policies: the gait under them (``hantr_rl.gait_np.GaitParams``), else None."""
+    threshold_model: str | None
+    """File name of the learned strike thresholds in the bundle, or None."""
     policy_files: dict[str, str]
     versions: dict[str, Any]
 
@@ -136,6 +148,9 @@ def parse_contract(data: dict[str, Any]) -> Contract:
             f" (supported: {SUPPORTED_VERSIONS}); update hantr-rl on the robot or re-export"
         )
     n = spec.NUM_JOINTS
+    period = float(_get(data, "control_period", ""))
+    if not (math.isfinite(period) and period > 0):
+        raise BundleError(f"contract.json: control_period must be positive [s], got {period}")
     ids = tuple(int(i) for i in _get(data, "servo_ids", ""))
     if sorted(ids) != list(spec.SERVO_IDS):
         raise BundleError(f"contract.json: servo_ids must be a permutation of 0..{n - 1}")
@@ -167,7 +182,7 @@ def parse_contract(data: dict[str, Any]) -> Contract:
     if mode not in ACTION_MODES:
         raise BundleError(f"contract.json: action.mode must be one of {ACTION_MODES}, got {mode!r}")
     a_size = int(_get(act, "size", "action."))
-    expected = 3 * spec.NUM_LEGS if mode == "foottip" else n
+    expected = 3 * spec.NUM_LEGS if mode in FOOT_ACTION_MODES else n
     if a_size != expected:
         raise BundleError(
             f"contract.json: action.size must be {expected} for {mode!r}, got {a_size}"
@@ -181,6 +196,8 @@ def parse_contract(data: dict[str, Any]) -> Contract:
         "last_action": a_size,
         "command": 3,
         "gait_phase": 2,
+        "gait_feet": 3 * spec.NUM_LEGS,
+        "gait_swing": spec.NUM_LEGS,
         "gyro": 3,
         "gravity": 3,
     }
@@ -190,11 +207,13 @@ def parse_contract(data: dict[str, Any]) -> Contract:
                 f"contract.json: segment {s.name!r} has size {s.size}, expected"
                 f" {expected_sizes[s.name]}"
             )
+        if s.name in GAIT_SEGMENTS and mode != "residual":
+            raise BundleError(
+                f"contract.json: segment {s.name!r} needs action.mode 'residual', got {mode!r}"
+            )
+    gait = _gait_params(data, period) if mode == "residual" else None
     cmd = _get(data, "command", "")
     lower, upper = _vector(data, "joint_lower", n), _vector(data, "joint_upper", n)
-    period = float(_get(data, "control_period", ""))
-    if not (math.isfinite(period) and period > 0):
-        raise BundleError(f"contract.json: control_period must be positive [s], got {period}")
     return Contract(
         format_version=int(version),
         control_period=period,
@@ -211,10 +230,41 @@ def parse_contract(data: dict[str, Any]) -> Contract:
         max_speed=float(_get(cmd, "max_speed", "command.")),
         max_yaw_rate=float(_get(cmd, "max_yaw_rate", "command.")),
         gait_frequency=float(_get(_get(data, "gait_phase", ""), "frequency", "gait_phase.")),
-        threshold_model=data.get("threshold_model"),
+        gait=gait,
+        threshold_model=_file_name(data.get("threshold_model"), "threshold_model"),
         policy_files=dict(_get(data, "policy", "")),
         versions=dict(data.get("versions", {})),
     )
+
+
+def _file_name(value: Any, key: str) -> str | None:
+    """A file name inside the bundle (no directories), or None."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value or Path(value).name != value:
+        raise BundleError(
+            f"contract.json: {key!r} must be a file name in the bundle, got {value!r}"
+        )
+    return value
+
+
+def _gait_params(data: dict[str, Any], period: float) -> Any:
+    """The ``gait`` of a ``residual`` contract as validated ``GaitParams`` at ``period``."""
+    from hantr_rl import gait_np  # numpy only; imported here: other bundles need no gait
+
+    fields = dict(_get(data, "gait", ""))
+    if "foot_orientation" in fields:
+        fields["foot_orientation"] = tuple(fields["foot_orientation"])
+    try:
+        params = gait_np.GaitParams(**fields)
+    except (TypeError, ValueError) as e:
+        raise BundleError(f"contract.json: 'gait' is not a valid tripod gait: {e}") from e
+    if abs(params.control_period - period) > 1e-9:
+        raise BundleError(
+            f"contract.json: gait.control_period ({params.control_period} s) must equal "
+            f"control_period ({period} s); re-export the bundle"
+        )
+    return params
 
 
 # --------------------------------------------------------------------------------------------
@@ -335,6 +385,12 @@ class Bundle:
     contract: Contract
     policy: Policy
 
+    @property
+    def threshold_file(self) -> Path | None:
+        """The learned strike thresholds' file, if the run fitted them."""
+        name = self.contract.threshold_model
+        return None if name is None else self.path / name
+
 
 def load_bundle(path: str | Path, *, backend: str = "auto") -> Bundle:
     """Read and validate a bundle directory.
@@ -374,6 +430,11 @@ def load_bundle(path: str | Path, *, backend: str = "auto") -> Bundle:
         if not npz or not (root / npz).is_file():
             raise BundleError(f"{root}: the numpy policy {npz!r} named in contract.json is missing")
         policy = NumpyPolicy(root / npz)
+    if contract.threshold_model and not (root / contract.threshold_model).is_file():
+        raise BundleError(
+            f"{root}: the threshold model {contract.threshold_model!r} named in contract.json is"
+            " missing; export the bundle again"
+        )
     probe = policy(np.zeros(contract.observation_size, dtype=np.float32))
     if np.shape(probe) != (contract.action_size,):
         raise BundleError(
@@ -434,6 +495,7 @@ class ObservationBuilder:
         goal_ticks: np.ndarray,
         last_action: np.ndarray,
         command: np.ndarray,
+        gait: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray:
         """The observation (N,) float32; advances the phase clock by one period.
 
@@ -442,6 +504,11 @@ class ObservationBuilder:
             goal_ticks: goals sent last cycle [ticks] (24,), servo ID order.
             last_action: the previous action (A,).
             command: (vx [m/s], vy [m/s], yaw rate [rad/s]), torso frame.
+            gait: for ``gait_feet``/``gait_swing``: the gait's foot targets minus their
+                nominal footprints (6, 3) [m] and its swinging legs (6,).
+
+        Raises:
+            BundleError: the contract has gait segments and ``gait`` is None.
         """
         self.phase = math.fmod(self.phase + self._dphase, 2.0 * math.pi)
         present = np.asarray(present_ticks, dtype=np.float64)[self.order]
@@ -463,6 +530,10 @@ class ObservationBuilder:
                 v = np.asarray(command, dtype=np.float64) / self.cmd_scale
             elif name == "gait_phase":
                 v = (math.sin(self.phase), math.cos(self.phase))
+            elif name in GAIT_SEGMENTS:
+                if gait is None:
+                    raise BundleError(f"segment {name!r} needs the gait's state: pass gait=")
+                v = np.ravel(gait[0]) if name == "gait_feet" else gait[1]
             elif name == "gyro":
                 v = gyro
             else:  # gravity; parse_contract admits no other name
@@ -492,8 +563,17 @@ class PolicyController:
         self._inverse = np.argsort(np.asarray(c.servo_ids))
         pose = c.default_pose.reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
         self.home_feet = kinematics_np.body_dkt(pose)  # (6, 3) [m], contract order = ID order
-        if c.action_mode == "foottip" and list(c.servo_ids) != list(spec.SERVO_IDS):
-            raise BundleError("foottip actions need servo_ids in servo ID order 0..23")
+        if c.action_mode in FOOT_ACTION_MODES and list(c.servo_ids) != list(spec.SERVO_IDS):
+            raise BundleError(f"{c.action_mode} actions need servo_ids in servo ID order 0..23")
+        self._gait: Any = None
+        if c.action_mode == "residual":
+            from hantr_rl import gait_np  # numpy only
+
+            self._gait = gait_np
+            self._gait_base = gait_np.arrays(c.gait)
+            self._table6 = c.gait.threshold_ticks is None
+            self.gait_state = gait_np.init_state(self._gait_base)
+            self.gait_goal = np.asarray(self.gait_state.q_goal, dtype=float)
 
     @property
     def home(self) -> np.ndarray:
@@ -508,11 +588,31 @@ class PolicyController:
         self.last_action = (
             self.goal.copy() if c.action_mode == "joint_absolute" else np.zeros(c.action_size)
         )
+        if self._gait is not None:  # the first stride starts from the nominal footprints
+            self.gait_state = self._gait.init_state(self._gait_base)
 
     def observe(self, inp: ControlInput) -> np.ndarray:
-        """The observation for this cycle (N,)."""
+        """The observation for this cycle (N,); a residual policy's gait runs its period here.
+
+        The gait runs on the same present and goal ticks, and walks at the same command, as in
+        the environment (``envs.locomotion.Locomotion.observe``).
+        """
+        gait = None
+        if self._gait is not None:
+            arrays = self._gait.command_arrays(
+                self._gait_base, np.asarray(inp.command, dtype=float)[:2], self._table6
+            )
+            self.gait_state, q_goal, _ = self._gait.step(
+                arrays, self.gait_state, inp.reading.present_ticks, inp.goal_ticks
+            )
+            self.gait_goal = np.asarray(q_goal, dtype=float)
+            seg = self.gait_state.segment
+            swing = (
+                (seg == self._gait.RISE) | (seg == self._gait.TRAVEL) | (seg == self._gait.DESCEND)
+            )
+            gait = (self.gait_state.feet - arrays.footprints, swing.astype(float))
         return self.observations.build(
-            inp.reading.present_ticks, inp.goal_ticks, self.last_action, inp.command
+            inp.reading.present_ticks, inp.goal_ticks, self.last_action, inp.command, gait
         )
 
     def goal_from_action(self, action: np.ndarray) -> np.ndarray:
@@ -523,10 +623,14 @@ class PolicyController:
         a = np.clip(action, *c.action_clip)
         if c.action_mode == "joint":
             return c.default_pose + c.action_scale * a
-        targets = self.home_feet + c.action_scale * a.reshape(spec.NUM_LEGS, 3)
+        if c.action_mode == "residual":  # over the targets of the gait's period in observe()
+            base, prev = np.asarray(self.gait_state.feet, dtype=float), self.gait_goal
+        else:
+            base, prev = self.home_feet, self.goal
+        targets = base + c.action_scale * a.reshape(spec.NUM_LEGS, 3)
         q, status = kinematics_np.body_ikt(targets, np.asarray(FOOT_ORIENTATION))
         ok = (status == kinematics_np.IKStatus.OK)[:, None]
-        prev = self.goal.reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
+        prev = prev.reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
         return np.where(ok, q, prev).reshape(-1)
 
     def act(self, inp: ControlInput) -> np.ndarray:

@@ -57,6 +57,25 @@ def parse_command(text: str) -> tuple[float, float, float]:
     return values  # type: ignore[return-value]
 
 
+def threshold_file(path: Path) -> Path:
+    """``--thresholds``: the model file itself, or the one a bundle directory names.
+
+    Raises:
+        BundleError: a bundle without a threshold model.
+    """
+    from .bundle import BundleError, load_bundle
+
+    if not path.is_dir():
+        return path
+    found = load_bundle(path, backend="numpy").threshold_file
+    if found is None:
+        raise BundleError(
+            f"{path}: this bundle has no learned thresholds; train with thresholds.enabled=true "
+            "or pass a threshold_model.npz"
+        )
+    return found
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The CLI's argument parser."""
     ap = argparse.ArgumentParser(
@@ -93,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--thresholds",
-        help="tripod gait: learned strike thresholds (threshold_model.npz) instead of Table 6",
+        type=Path,
+        help="tripod gait: learned strike thresholds instead of Table 6: a threshold_model.npz,"
+        " or a bundle directory whose run fitted them",
     )
     ap.add_argument("--no-bulk-read", action="store_true", help="never use BULK_READ")
     ap.add_argument(
@@ -133,7 +154,7 @@ def _controller(args: argparse.Namespace, rate: float | None) -> tuple[Controlle
         if args.thresholds is not None:
             from hantr_rl.thresholds import ThresholdModel
 
-            model = ThresholdModel.load(args.thresholds)
+            model = ThresholdModel.load(threshold_file(args.thresholds))
         return TripodGaitController(params, model), rate
     pose = sit_pose() if args.pose == "sit" else home_pose()
     return HoldPose(pose, name=f"pose_{args.pose}"), rate

@@ -35,7 +35,8 @@ import numpy as np
 
 from envs import hantr_model
 from envs.servo import ServoParams, servo_torque
-from hantr_rl import kinematics, spec
+from hantr_rl import _gait_core, gait, kinematics, spec
+from hantr_rl.gait import GaitParams
 
 # --------------------------------------------------------------------------------------------
 # Configuration
@@ -53,10 +54,14 @@ class RewardScales:
     orientation: float = -5.0
     height: float = -50.0
     torques: float = -0.02
-    action_rate: float = -0.5
+    action_rate: float = -0.01
+    """legged_gym's weight. With -0.5 (and termination -20) an exploring policy's per-step
+    penalties (about -0.25) outweighed a fall (-0.4 once): PPO learned to fall at once (mean
+    episode length 300 -> 17 control steps within 100 iterations, measured)."""
     joint_limits: float = -2.0
     feet_slip: float = -0.5
-    termination: float = -20.0
+    termination: float = -200.0
+    """A fall must cost more than the penalties it saves (see ``action_rate``)."""
 
 
 @dataclass(frozen=True)
@@ -120,6 +125,10 @@ class RandomizationConfig:
     """Age of the joint reading at the end of a control step [s]."""
 
 
+ACTION_MODES = ("joint", "foottip", "residual", "joint_absolute")
+"""The task's action modes; see :attr:`LocomotionConfig.action_mode`."""
+
+
 @dataclass(frozen=True)
 class LocomotionConfig:
     """Everything the locomotion task can vary; see :func:`default_config`."""
@@ -130,15 +139,21 @@ class LocomotionConfig:
     """Physics step [s]."""
     episode_length: int = 1000
     """Control steps per episode (20 s at 50 Hz)."""
-    action_mode: Literal["joint", "foottip", "joint_absolute"] = "joint"
+    action_mode: Literal["joint", "foottip", "residual", "joint_absolute"] = "joint"
     """``joint``: goals = home pose + scale * action, action in [-1, 1];
     ``foottip``: foot targets = home feet + scale * action through the IKT;
+    ``residual``: foot targets = the tripod gait's (``gait``, walking at the command) + scale *
+    action through the IKT: a residual policy over the thesis's gait;
     ``joint_absolute``: the action is the 24 servo goals in radians (for scripted gaits such as
     the thesis's tripod, and for replaying the robot's own commands)."""
     joint_action_scale: float = 0.35
     """Joint-space action scale [rad per unit action]."""
     foottip_action_scale: float = 0.05
-    """Foottip-space action scale [m per unit action]."""
+    """Foottip-space action scale [m per unit action] (``foottip`` and ``residual``)."""
+    gait: GaitParams = field(default_factory=GaitParams)
+    """The tripod gait under a ``residual`` policy. Its direction of travel and foottip speed
+    follow the velocity command (:func:`hantr_rl.gait.command_arrays`) and its control period
+    is the task's ``ctrl_dt``; strike detection reads the same bus readings the actor does."""
     cable_safe: bool = True
     """Clip Coxa goals to +-90 deg (the real robot's cable limit)."""
     use_imu: bool = True
@@ -182,11 +197,8 @@ class LocomotionConfig:
             )
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
-        if self.action_mode not in ("joint", "foottip", "joint_absolute"):
-            raise ValueError(
-                "action_mode must be 'joint', 'foottip' or 'joint_absolute', "
-                f"got {self.action_mode!r}"
-            )
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.terrain not in hantr_model.TERRAINS:
             raise ValueError(f"terrain must be one of {hantr_model.TERRAINS}, got {self.terrain!r}")
         lat = self.randomization.read_latency
@@ -216,6 +228,8 @@ OBS_ERROR_TICK_SCALE = 1.0 / 32.0
 """Regulating error in the observation, per tick (32 ticks is the compliance slope)."""
 OBS_GYRO_SCALE = 0.5
 """Gyro in the observation, per rad/s."""
+OBS_GAIT_FEET_SCALE = 20.0
+"""The gait's foot targets relative to their nominal footprints in the observation, per m."""
 
 
 @dataclass(frozen=True)
@@ -272,6 +286,10 @@ class Locomotion:
         self.goal_hi = np.tile(hi, spec.NUM_LEGS)
         self.home_ticks = spec.rad_to_ticks(self.home_qpos[idx.qpos_adr]).astype(np.float64)
         self._foot_friction = float(m.geom_friction[idx.foot_geom_id[0], 0])
+        # The gait under a residual policy, at the task's period (validated on the host here).
+        self.gait_params = dataclasses.replace(cfg.gait, control_period=cfg.ctrl_dt)
+        self.gait_base = gait.arrays(self.gait_params)
+        self._gait_table6 = self.gait_params.threshold_ticks is None
         # Link bodies (everything but the world and the torso) for mass randomisation.
         self._link_bodies = np.asarray(idx.link_body_id).reshape(-1)
         # Foot sphere and site offsets inside the Tibia body: Tibia length changes move both
@@ -282,9 +300,15 @@ class Locomotion:
 
     # ---------------------------------------------------------------- sizes and layout
     @property
+    def residual(self) -> bool:
+        """Whether actions are residuals over the tripod gait (``action_mode="residual"``)."""
+        return self.config.action_mode == "residual"
+
+    @property
     def action_size(self) -> int:
-        """24 joint goals, or 18 foottip coordinates."""
-        return 3 * spec.NUM_LEGS if self.config.action_mode == "foottip" else spec.NUM_JOINTS
+        """24 joint goals, or 18 foottip coordinates (``foottip`` and ``residual``)."""
+        foot = self.config.action_mode in ("foottip", "residual")
+        return 3 * spec.NUM_LEGS if foot else spec.NUM_JOINTS
 
     @property
     def n_substeps(self) -> int:
@@ -315,6 +339,19 @@ class Locomotion:
             ),
             ObsSegment("gait_phase", 2, 1.0, "sin and cos of the phase clock"),
         ]
+        if self.residual:
+            segs += [
+                ObsSegment(
+                    "gait_feet",
+                    3 * spec.NUM_LEGS,
+                    OBS_GAIT_FEET_SCALE,
+                    "the gait's foot targets for the next period minus their nominal "
+                    "footprints [m], R0, leg order",
+                ),
+                ObsSegment(
+                    "gait_swing", spec.NUM_LEGS, 1.0, "1 where the gait swings the leg, else 0"
+                ),
+            ]
         if self.config.use_imu:
             segs += [
                 ObsSegment(
@@ -467,6 +504,8 @@ class Locomotion:
             "feet_prev": jnp.zeros((spec.NUM_LEGS, 3)),
             "torque_sq": jnp.zeros(()),
         }
+        if self.residual:
+            info["gait"] = gait.init_state(self.gait_base)
         return info, qpos, qvel
 
     def sample_command(self, rng: jax.Array) -> jax.Array:
@@ -489,10 +528,16 @@ class Locomotion:
         if cfg.action_mode == "joint":
             goal = jnp.asarray(self.home_q).reshape(-1) + cfg.joint_action_scale * action
         else:
-            targets = self.home_feet + cfg.foottip_action_scale * action.reshape(spec.NUM_LEGS, 3)
+            # foottip: offsets from the home feet; residual: from the gait's targets, and a leg
+            # whose target has no solution falls back on the gait's own goal.
+            if self.residual:
+                base, prev = info["gait"].feet, info["gait"].q_goal
+            else:
+                base, prev = self.home_feet, info["goal"]
+            targets = base + cfg.foottip_action_scale * action.reshape(spec.NUM_LEGS, 3)
             q, status = kinematics.body_ikt(targets, jnp.array([0.0, 0.0, -1.0]))
             ok = (status == kinematics.IKStatus.OK)[:, None]
-            prev = info["goal"].reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
+            prev = prev.reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
             goal = jnp.where(ok, q, prev).reshape(-1)
         return jnp.clip(goal, self.goal_lo, self.goal_hi)
 
@@ -562,6 +607,17 @@ class Locomotion:
             cmd / jnp.maximum(cmd_scale, 1e-6),
             jnp.array([jnp.sin(phase), jnp.cos(phase)]),
         ]
+        if self.residual:
+            # The gait's period runs on this reading, as the robot's runtime runs it; the
+            # actor sees the targets its residual will be added to in the next control().
+            g_arrays = _gait_core.command_arrays(jnp, self.gait_base, cmd[:2], self._gait_table6)
+            gait_state, _, _ = gait.step(g_arrays, info["gait"], ticks, goal_ticks)
+            seg = gait_state.segment
+            swing = (seg == gait.RISE) | (seg == gait.TRAVEL) | (seg == gait.DESCEND)
+            parts += [
+                (gait_state.feet - g_arrays.footprints).reshape(-1) * OBS_GAIT_FEET_SCALE,
+                swing.astype(ticks.dtype),
+            ]
         if cfg.use_imu:
             gyro = sd[jnp.asarray(idx.gyro_adr)] + cfg.noise.gyro * jax.random.normal(k_gyro, (3,))
             g_noisy = gravity + cfg.noise.gravity * jax.random.normal(k_grav, (3,))
@@ -637,6 +693,8 @@ class Locomotion:
             feet_prev=feet,
             command=jnp.where(resample, self.sample_command(k_cmd), cmd),
         )
+        if self.residual:
+            new_info["gait"] = gait_state
         obs = {
             "state": jnp.where(finite, actor, 0.0),
             "privileged_state": jnp.where(finite, privileged, 0.0),
@@ -659,13 +717,19 @@ class Locomotion:
         """Observation at the start of an episode (pure): ``(obs, info, zeroed metrics)``.
 
         ``phys`` is the simulator's state at reset (``read_q`` its joint angles, ``torque_sq``
-        zero); only the RNG of ``info`` advances.
+        zero); only the RNG and the phase clock of ``info`` advance (and, in ``residual`` mode,
+        the gait, whose first period ran on this reading).
         """
         obs, _, _, metrics, after = self.observe(
             info, jnp.zeros(self.action_size), info["goal"], phys
         )
         info = dict(info)
         info["rng"] = after["rng"]
+        # The observation showed the clock one period on, as the robot's runtime advances it
+        # before every observation; the next one must show it two periods on.
+        info["phase"] = after["phase"]
+        if self.residual:  # the gait's first period ran on this reading, as on the robot
+            info["gait"] = after["gait"]
         return obs, info, jax.tree.map(jnp.zeros_like, metrics)
 
 

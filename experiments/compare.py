@@ -18,6 +18,8 @@ Controllers:
   robot runs (:mod:`deploy.bundle`); the task is configured from the bundle's contract (action
   mode and scale, control period, command scales, IMU) and its observation layout is checked
   against the contract, so the policy sees exactly what it was trained on;
+- ``learned_gait`` (``residual`` bundles): the gait under the policy with zero residuals, a
+  fixed-threshold tripod gait with the bundle's own stride, lift and descent;
 - ``tripod``: the thesis's seamless tripod gait with Table 6's fixed thresholds (adaptive mode);
 - ``non_adaptive``: the same gait without strike detection, feet to a fixed height.
 
@@ -202,9 +204,11 @@ class LearnedController(Controller):
             {"joint_action_scale": c.action_scale}
             if mode == "joint"
             else {"foottip_action_scale": c.action_scale}
-            if mode == "foottip"
+            if mode in ("foottip", "residual")
             else {}
         )
+        if mode == "residual":  # the gait under the policy, as exported
+            scale["gait"] = c.gait
         return dataclasses.replace(
             base,
             ctrl_dt=c.control_period,
@@ -227,6 +231,21 @@ class LearnedController(Controller):
         return StepOut(np.clip(self.bundle.policy(obs["state"]), lo, hi).astype(np.float32))
 
 
+class ZeroResidualController(LearnedController):
+    """The gait under a ``residual`` policy, alone: the same task with zero residuals.
+
+    It separates what the policy learned from what its gait's parameters give: a fixed-threshold
+    tripod gait too, with the bundle's stride, lift and descent.
+    """
+
+    name = "learned_gait"
+
+    def act(self, obs: dict[str, np.ndarray]) -> StepOut:
+        """Zero residuals: the gait's own targets."""
+        n = obs["state"].shape[0]
+        return StepOut(np.zeros((n, self.contract.action_size), np.float32))
+
+
 def check_contract(contract: Any, task: Locomotion) -> None:
     """Raise ``ValueError`` unless ``task`` observes and acts as the bundle's contract says."""
     ours = [(s.name, s.size, float(s.scale)) for s in task.observation_layout()]
@@ -239,6 +258,10 @@ def check_contract(contract: Any, task: Locomotion) -> None:
     home = np.asarray(task.home_q).reshape(-1)
     if not np.allclose(contract.default_pose, home, atol=1e-9):
         raise ValueError("the bundle's default pose differs from the task's home pose")
+    if contract.action_mode == "residual" and contract.gait != task.gait_params:
+        raise ValueError(
+            f"the bundle's gait {contract.gait} differs from the task's {task.gait_params}"
+        )
     if contract.action_size != task.action_size:
         raise ValueError(
             f"the bundle acts with {contract.action_size} numbers, the task takes "
@@ -580,7 +603,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         model = ThresholdModel.load(args.thresholds)
         controllers.insert(1, GaitController("tripod_learned_thr", model))
     if args.bundle:
-        controllers.insert(0, LearnedController(args.bundle))
+        learned = LearnedController(args.bundle)
+        controllers.insert(0, learned)
+        if learned.contract.action_mode == "residual":
+            controllers.insert(1, ZeroResidualController(args.bundle))
     speeds = np.repeat(np.asarray(args.speeds), args.seeds)
     rows: list[Row] = []
     traces: dict[tuple[str, str], Trace] = {}

@@ -20,19 +20,16 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import math
 import sys
 from collections.abc import Sequence
 
 import numpy as np
 
-from envs import gait_policy
-from envs.batch_env import BatchLocomotion
 from envs.locomotion import LocomotionConfig
 from experiments import _report
-from hantr_rl import metrics
 from hantr_rl import thresholds as th
 from hantr_rl.gait import GaitParams
+from hantr_rl.training import strikes
 
 ORACLE_DELAY = 3
 """Control periods of true contact before the oracle ends a descent (60 ms at 50 Hz)."""
@@ -42,51 +39,17 @@ BODY_HEIGHT = 0.175
 """Torso height of the data runs [m], below the home pose's: the deep descent stays reachable."""
 TERRAIN_OPTIONS = {"flat": {}, "rough": {"terrain": "rough", "rough_amplitude": 0.02}}
 """Terrains of the comparison: keyword overrides of :class:`envs.locomotion.LocomotionConfig`."""
-STAT_KEYS = ("precision", "recall", "latency", "midair_stops")
+STAT_KEYS = strikes.STAT_KEYS
 
 
 def collect(
     terrain: str, speeds: Sequence[float], directions: int, steps: int, seed: int
 ) -> tuple[th.StrikeDataset, np.ndarray, np.ndarray]:
     """Rollouts with detection off on ``terrain``: the dataset, each env's speed and direction."""
-    speed = np.repeat(np.asarray(speeds, float), directions)
-    direction = np.tile(np.arange(directions) * 2.0 * math.pi / directions, len(speeds))
-    cfg = LocomotionConfig(action_mode="joint_absolute", **TERRAIN_OPTIONS[terrain])
-    env = BatchLocomotion(len(speed), cfg, seed=seed)
-    params = [
-        GaitParams(
-            direction=float(a),
-            foottip_speed=float(v),
-            threshold_ticks=1e6,  # never fires: the oracle ends the descents
-            descent_depth=DESCENT_DEPTH,
-            body_height=BODY_HEIGHT,
-            control_period=cfg.ctrl_dt,
-        )
-        for a, v in zip(direction, speed, strict=True)
-    ]
-    r = gait_policy.rollout(env, params, steps, oracle_delay=ORACLE_DELAY)
-    data = th.dataset(
-        r.present_ticks,
-        r.error_ticks,
-        r.in_descent,
-        r.target_height,
-        r.contact,
-        r.swinging,
-        speed,
-        r.dt,
+    gait = GaitParams(descent_depth=DESCENT_DEPTH, body_height=BODY_HEIGHT)
+    return strikes.collect(
+        TERRAIN_OPTIONS[terrain], speeds, directions, steps, seed, gait, ORACLE_DELAY
     )
-    return data, speed, direction
-
-
-def _stats(model: th.ThresholdModel | np.ndarray, data: th.StrikeDataset) -> dict[str, float]:
-    s = th.score(model, data)
-    out = {}
-    for k in STAT_KEYS:
-        iv = metrics.summarize(getattr(s, k))
-        out[k] = iv.mean
-    out["detections"] = float(np.sum(s.detections))
-    out["touchdowns"] = float(np.sum(s.touchdowns))
-    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -118,31 +81,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     steps = int(round(args.seconds / LocomotionConfig().ctrl_dt))
 
     sets = {t: collect(t, speeds, args.directions, steps, args.seed) for t in terrains}
-    # Train on the even directions of every terrain and speed, test on the odd ones.
-    train_parts, test = [], {}
-    for t, (data, speed, _) in sets.items():
-        idx = np.arange(speed.size)
-        train_parts.append(data.select(idx % 2 == 0))
-        test[t] = (data.select(idx % 2 == 1), speed[idx % 2 == 1])
-    train = _concat(train_parts)
-    m = train.in_descent
-    init = th.ThresholdModel.imitate(train.features[m], th.table6_thresholds(train)[m])
-    model = th.fit(train, init, w_false=args.w_false, steps=args.fit_steps)
+    model, results = strikes.fit_and_score(sets, speeds, args.w_false, args.fit_steps)
     model.save(out / "threshold_model.npz")
-
+    names = {"table6": "Table 6", "learned": "learned"}
     rows, csv_rows = [], []
-    for t, (data, speed) in test.items():
-        for v in speeds:
-            sub = data.select(speed == v)
-            for name, thr in (("Table 6", th.table6_thresholds(sub)), ("learned", model)):
-                s = _stats(thr, sub)
-                rows.append(
-                    [t, f"{v:g}", name]
-                    + [_report.fmt(s["precision"]), _report.fmt(s["recall"])]
-                    + [_report.fmt(1e3 * s["latency"]), _report.fmt(s["midair_stops"])]
-                    + [f"{s['detections']:.0f} / {s['touchdowns']:.0f}"]
-                )
-                csv_rows.append([t, v, name] + [s[k] for k in (*STAT_KEYS, "detections")])
+    for r in results:
+        rows.append(
+            [r["terrain"], f"{r['foottip_speed']:g}", names[r["threshold"]]]
+            + [_report.fmt(r["precision"]), _report.fmt(r["recall"])]
+            + [_report.fmt(1e3 * r["latency"]), _report.fmt(r["midair_stops"])]
+            + [f"{r['detections']:.0f} / {r['touchdowns']:.0f}"]
+        )
+        csv_rows.append(
+            [r["terrain"], r["foottip_speed"], names[r["threshold"]]]
+            + [r[k] for k in (*STAT_KEYS, "detections")]
+        )
     header = [
         "terrain",
         "foottip speed [m/s]",
@@ -177,22 +130,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     _plot(csv_rows, terrains, speeds, out / "thresholds.png")
     print(md)
     return 0
-
-
-def _concat(parts: Sequence[th.StrikeDataset]) -> th.StrikeDataset:
-    """Datasets of equal length side by side along the environment axis."""
-
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([getattr(p, name) for p in parts], axis=1)
-
-    return th.StrikeDataset(
-        cat("features"),
-        cat("error_ticks"),
-        cat("in_descent"),
-        cat("contact"),
-        cat("swinging"),
-        parts[0].dt,
-    )
 
 
 def _plot(rows: list[list], terrains: list[str], speeds: list[float], path) -> None:

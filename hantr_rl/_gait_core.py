@@ -334,6 +334,62 @@ def _support_speed(xp: Any, stride: Any, lift: Any, depth: Any, back: Any, speed
     return stride * speed / (lift + stride + back + descent)
 
 
+COMMAND_MIN_SPEED = 1e-3
+"""[m/s] body speed commands below this tread in place (stride 0) along the base direction."""
+COMMAND_TREAD_FOOTTIP_SPEED = 0.1
+"""[m/s] foottip speed of treading in place (the slowest Table 6 speed)."""
+_MAX_STEP_FRACTION = 0.95  # of lift_height per period: GaitParams' validity bound, with margin
+
+
+def command_arrays(xp: Any, p: GaitArrays, command_xy: Any, table6: bool) -> GaitArrays:
+    """The gait ``p`` set to walk at a body velocity command (traceable, branch-free).
+
+    The direction of travel becomes the command's, and the foottip speed the one whose nominal
+    support speed (:meth:`GaitParams.support_speed`, the relation
+    :meth:`GaitParams.for_body_speed` inverts) is the commanded speed; a command below
+    :data:`COMMAND_MIN_SPEED` treads in place. The foottip speed is capped where one period's
+    step would reach ``lift_height`` (the gait's validity bound). This is how the ``residual``
+    action mode of :mod:`envs.locomotion` and the robot's runtime derive the gait under a
+    policy from the same command, so both must call it.
+
+    Args:
+        xp: array namespace.
+        p: base gait parameters (their ``direction`` is kept for treading in place).
+        command_xy: (2,) body velocity command (vx, vy) in R0 [m/s].
+        table6: whether the strike threshold follows Table 6 at the new foottip speed (a base
+            without an explicit ``threshold_ticks``); else ``p.threshold_ticks`` is kept.
+    """
+    dtype = p.footprints.dtype
+    vx = xp.asarray(command_xy[0], dtype=dtype)
+    vy = xp.asarray(command_xy[1], dtype=dtype)
+    speed = xp.sqrt(vx * vx + vy * vy)
+    moving = speed > COMMAND_MIN_SPEED
+    depth = xp.where(p.adaptive, p.descent_depth, 0.0 * p.descent_depth)
+    path = (
+        p.lift_height
+        + p.stride
+        + p.descent_backstep
+        + xp.sqrt(p.descent_backstep * p.descent_backstep + (p.lift_height + depth) ** 2)
+    )
+    top = _MAX_STEP_FRACTION * p.lift_height / p.control_period
+    foottip = speed * path / xp.maximum(p.stride, _TINY)
+    foottip = xp.where(moving, foottip, COMMAND_TREAD_FOOTTIP_SPEED + 0.0 * foottip)
+    foottip = xp.clip(foottip, 0.0, top)
+    threshold = p.threshold_ticks
+    if table6:
+        threshold = xp.interp(
+            foottip,
+            xp.asarray(spec.STRIKE_THRESHOLD_SPEEDS, dtype=dtype),
+            xp.asarray(spec.STRIKE_THRESHOLD_TICKS, dtype=dtype),
+        ).astype(dtype)
+    return p._replace(
+        stride=xp.where(moving, p.stride, 0.0 * p.stride).astype(dtype),
+        foottip_speed=foottip.astype(dtype),
+        direction=xp.where(moving, xp.arctan2(vy, vx), p.direction).astype(dtype),
+        threshold_ticks=threshold,
+    )
+
+
 def _tripod_mask(xp: Any, swing_tripod: Any) -> Any:
     """(6,) bool: which legs belong to tripod ``swing_tripod`` (0 or 1) of ``spec.TRIPODS``."""
     masks = [[leg in tri for leg in range(spec.NUM_LEGS)] for tri in spec.TRIPODS]

@@ -16,6 +16,9 @@ A bundle is a directory (format ``hantr-bundle``, version :data:`FORMAT_VERSION`
 - ``policy.onnx``: the same function, input ``"obs"`` float32 (B, N), output ``"actions"``
   (B, A): ``torch.onnx.export`` of rsl_rl's actor, or built from the npz weights with the
   ``onnx`` helper API for Brax runs.
+- ``threshold_model.npz`` (when the run fitted one): learned strike thresholds for the tripod
+  gait (:class:`hantr_rl.thresholds.ThresholdModel`), named by the contract's
+  ``threshold_model``; ``hantr-deploy --gait tripod --thresholds BUNDLE`` walks with them.
 
 Every number in the contract comes from the run's own task object (``Locomotion``), never from a
 second copy. The bundle is built in a temporary directory beside the target and renamed into
@@ -25,6 +28,7 @@ place, so a reader never sees a partial bundle.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.metadata
 import json
 import platform
@@ -44,6 +48,8 @@ FORMAT_VERSION = 1
 CONTRACT_FILE = "contract.json"
 NUMPY_FILE = "policy.npz"
 ONNX_FILE = "policy.onnx"
+THRESHOLD_FILE = "threshold_model.npz"
+"""The run's learned strike thresholds (:mod:`hantr_rl.training.strikes`), copied as is."""
 ONNX_OPSET = 18
 
 
@@ -213,6 +219,13 @@ def _version(dist: str) -> str | None:
         return None
 
 
+def _gait_fields(params: Any) -> dict[str, Any]:
+    """A ``GaitParams`` as JSON-ready fields (the runtime rebuilds and re-validates it)."""
+    out = dataclasses.asdict(params)
+    out["foot_orientation"] = [float(v) for v in params.foot_orientation]
+    return out
+
+
 def contract(task: Any, algorithm: str, obs_size: int, action_size: int) -> dict[str, Any]:
     """The ``contract.json`` of a policy trained on ``task`` (an envs.locomotion.Locomotion)."""
     cfg = task.config
@@ -250,6 +263,7 @@ def contract(task: Any, algorithm: str, obs_size: int, action_size: int) -> dict
         },
         "command": {"max_speed": cfg.command.max_speed, "max_yaw_rate": cfg.command.max_yaw_rate},
         "gait_phase": {"frequency": cfg.gait_frequency},
+        **({"gait": _gait_fields(task.gait_params)} if cfg.action_mode == "residual" else {}),
         "threshold_model": None,
         "policy": {"onnx": ONNX_FILE, "numpy": NUMPY_FILE},
     }
@@ -260,19 +274,36 @@ def contract(task: Any, algorithm: str, obs_size: int, action_size: int) -> dict
 # --------------------------------------------------------------------------------------------
 
 
-def training_policy(run_dir: str | Path) -> tuple[Any, Any, dict[str, np.ndarray]]:
-    """The run's latest policy: ``(cfg, training-time policy fn, npz weights)``.
+def training_policy(
+    run_dir: str | Path, checkpoint: int | None = None
+) -> tuple[Any, Any, dict[str, np.ndarray]]:
+    """A run's policy: ``(cfg, training-time policy fn, npz weights)``.
 
     The policy function maps observations (B, N) float32 numpy to actions (B, A) numpy exactly
     as the training code evaluates it (torch module, or Brax's deterministic ``make_policy``).
+
+    Args:
+        run_dir: the run directory.
+        checkpoint: completed iterations of the checkpoint to load; ``None`` for the latest.
+
+    Raises:
+        FileNotFoundError: no such checkpoint (the message lists those there are).
     """
     from envs.locomotion import Locomotion
-    from hantr_rl.training.run import latest_checkpoint, load_run_config
+    from hantr_rl.training.run import checkpoints, latest_checkpoint, load_run_config
 
     cfg = load_run_config(run_dir)
     task = Locomotion(cfg.env)
     sizes = task.observation_size()
-    _, path = latest_checkpoint(run_dir)
+    if checkpoint is None:
+        _, path = latest_checkpoint(run_dir)
+    else:
+        found = dict(checkpoints(run_dir))
+        if checkpoint not in found:
+            raise FileNotFoundError(
+                f"{run_dir} has no checkpoint after {checkpoint} iterations; it has {sorted(found)}"
+            )
+        path = found[checkpoint]
     if cfg.algorithm == "rsl_rl":
         import torch
         from tensordict import TensorDict
@@ -335,6 +366,10 @@ def export_run(run_dir: str | Path, out: str | Path | None = None, overwrite: bo
             onnx_from_rsl(fn.actor, tmp / ONNX_FILE)
         else:
             onnx_from_weights(weights, tmp / ONNX_FILE)
+        thresholds = run_dir / THRESHOLD_FILE
+        if thresholds.is_file():  # fitted by train.py after the policy
+            shutil.copyfile(thresholds, tmp / THRESHOLD_FILE)
+            doc["threshold_model"] = THRESHOLD_FILE
         (tmp / CONTRACT_FILE).write_text(json.dumps(doc, indent=2) + "\n")
         if out.exists():
             old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old."))

@@ -26,6 +26,8 @@ import jax.numpy as jnp
 
 from hantr_rl import _gait_core as _core
 from hantr_rl._gait_core import (
+    COMMAND_MIN_SPEED,
+    COMMAND_TREAD_FOOTTIP_SPEED,
     DESCEND,
     JOINED,
     MODES,
@@ -40,6 +42,8 @@ from hantr_rl._gait_core import (
 )
 
 __all__ = [
+    "COMMAND_MIN_SPEED",
+    "COMMAND_TREAD_FOOTTIP_SPEED",
     "DESCEND",
     "JOINED",
     "MODES",
@@ -51,6 +55,7 @@ __all__ = [
     "GaitParams",
     "GaitState",
     "arrays",
+    "command_arrays",
     "init_state",
     "leg_errors",
     "stack_params",
@@ -74,6 +79,22 @@ def stack_params(params: Sequence[GaitParams]) -> GaitArrays:
     if not params:
         raise ValueError("stack_params needs at least one GaitParams")
     return jax.tree.map(lambda *xs: jnp.stack(xs), *(arrays(p) for p in params))
+
+
+def command_arrays(
+    params: GaitParams | GaitArrays, command_xy: Any, table6: bool | None = None
+) -> GaitArrays:
+    """``params`` set to walk at the body velocity command ``command_xy`` (vx, vy) [m/s].
+
+    See :func:`hantr_rl._gait_core.command_arrays`. ``table6`` (whether the threshold follows
+    Table 6 at the new foottip speed) defaults to ``params.threshold_ticks is None`` for
+    :class:`GaitParams`; pass it explicitly for :class:`GaitArrays`.
+    """
+    if table6 is None:
+        if not isinstance(params, GaitParams):
+            raise TypeError("command_arrays: pass table6 explicitly with GaitArrays")
+        table6 = params.threshold_ticks is None
+    return _core.command_arrays(jnp, arrays(params), jnp.asarray(command_xy), bool(table6))
 
 
 def init_state(params: GaitParams | GaitArrays) -> GaitState:

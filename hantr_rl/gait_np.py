@@ -17,6 +17,8 @@ import numpy as np
 
 from hantr_rl import _gait_core as _core
 from hantr_rl._gait_core import (
+    COMMAND_MIN_SPEED,
+    COMMAND_TREAD_FOOTTIP_SPEED,
     DESCEND,
     JOINED,
     MODES,
@@ -31,6 +33,8 @@ from hantr_rl._gait_core import (
 )
 
 __all__ = [
+    "COMMAND_MIN_SPEED",
+    "COMMAND_TREAD_FOOTTIP_SPEED",
     "DESCEND",
     "JOINED",
     "MODES",
@@ -42,6 +46,7 @@ __all__ = [
     "GaitParams",
     "GaitState",
     "arrays",
+    "command_arrays",
     "init_state",
     "leg_errors",
     "step",
@@ -57,6 +62,22 @@ def arrays(params: GaitParams | GaitArrays) -> GaitArrays:
     if not isinstance(params, GaitParams):
         raise TypeError(f"params must be GaitParams or GaitArrays, got {type(params).__name__}")
     return _core.to_arrays(np, params, np.float64)
+
+
+def command_arrays(
+    params: GaitParams | GaitArrays, command_xy: Any, table6: bool | None = None
+) -> GaitArrays:
+    """``params`` set to walk at the body velocity command ``command_xy`` (vx, vy) [m/s].
+
+    See :func:`hantr_rl._gait_core.command_arrays`. ``table6`` (whether the threshold follows
+    Table 6 at the new foottip speed) defaults to ``params.threshold_ticks is None`` for
+    :class:`GaitParams`; pass it explicitly for :class:`GaitArrays`.
+    """
+    if table6 is None:
+        if not isinstance(params, GaitParams):
+            raise TypeError("command_arrays: pass table6 explicitly with GaitArrays")
+        table6 = params.threshold_ticks is None
+    return _core.command_arrays(np, arrays(params), np.asarray(command_xy), bool(table6))
 
 
 def init_state(params: GaitParams | GaitArrays) -> GaitState:

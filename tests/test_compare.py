@@ -159,3 +159,21 @@ def test_constant_learned_thresholds_reproduce_table6() -> None:
     )
     np.testing.assert_array_equal(learned.detected, fixed.detected)
     np.testing.assert_allclose(learned.torso_xy, fixed.torso_xy, atol=1e-9)
+
+
+def test_residual_bundle_walks_its_gait(tmp_path: Path) -> None:
+    """A residual bundle with zero output is its gait: ``learned`` equals ``learned_gait``."""
+    gait = GaitParams(stride=0.04, descent_depth=0.01)
+    task = Locomotion(LocomotionConfig(use_imu=False, action_mode="residual", gait=gait))
+    path = _zero_bundle(tmp_path / "bundle", task)
+    learned, alone = compare.LearnedController(path), compare.ZeroResidualController(path)
+    base = LocomotionConfig(init_yaw=0.0, episode_length=100)
+    cfg = learned.config(base)
+    assert cfg.action_mode == "residual" and cfg.gait == task.gait_params
+    speeds = np.full(2, SPEED)
+    a = compare.run_batch(learned, base, speeds, 40, seed=1, nthread=1)
+    b = compare.run_batch(alone, base, speeds, 40, seed=1, nthread=1)
+    np.testing.assert_array_equal(a.torso_xy, b.torso_xy)
+    per = compare.episode_metrics(a, warmup=10)
+    assert np.all(per["speed"] > MIN_SPEED_FRACTION * SPEED)
+    assert np.all(per["falls"] == 0)

@@ -25,6 +25,12 @@ TINY = [
     "iterations=2",
     "rsl_rl.num_steps_per_env=8",
     "env.episode_length=12",
+    # A tiny threshold fit: one speed, two directions (one to fit, one to score), flat.
+    "thresholds.foottip_speeds=[0.3]",
+    "thresholds.terrains=[flat]",
+    "thresholds.directions=2",
+    "thresholds.seconds=2.0",
+    "thresholds.fit_steps=20",
 ]
 
 
@@ -56,7 +62,7 @@ def test_bundle_files_and_contract(run):
     run_dir, cfg = run
     bundle = run_dir / "bundle"
     assert sorted(p.name for p in bundle.iterdir()) == sorted(
-        [export.CONTRACT_FILE, export.NUMPY_FILE, export.ONNX_FILE]
+        [export.CONTRACT_FILE, export.NUMPY_FILE, export.ONNX_FILE, export.THRESHOLD_FILE]
     )
     doc = json.loads((bundle / export.CONTRACT_FILE).read_text())
     task = Locomotion(cfg.env)
@@ -70,31 +76,34 @@ def test_bundle_files_and_contract(run):
     assert doc["observation"]["size"] == task.observation_size()["state"]
     assert [s["name"] for s in doc["observation"]["segments"]] == [s.name for s in layout]
     assert [s["scale"] for s in doc["observation"]["segments"]] == [s.scale for s in layout]
+    foot = cfg.env.action_mode in ("foottip", "residual")
     assert doc["action"] == {
-        "mode": "joint",
-        "size": spec.NUM_JOINTS,
-        "scale": cfg.env.joint_action_scale,
+        "mode": cfg.env.action_mode,
+        "size": task.action_size,
+        "scale": cfg.env.foottip_action_scale if foot else cfg.env.joint_action_scale,
         "clip": [-1.0, 1.0],
     }
+    if cfg.env.action_mode == "residual":
+        assert doc["gait"]["stride"] == task.gait_params.stride
     assert doc["command"] == {
         "max_speed": cfg.env.command.max_speed,
         "max_yaw_rate": cfg.env.command.max_yaw_rate,
     }
     assert doc["gait_phase"] == {"frequency": cfg.env.gait_frequency}
-    assert doc["threshold_model"] is None
+    assert doc["threshold_model"] == export.THRESHOLD_FILE
     assert doc["policy"] == {"onnx": "policy.onnx", "numpy": "policy.npz"}
     assert set(doc["versions"]) >= {"hantr_rl", "python", "torch", "rsl-rl-lib"}
 
 
 def test_numpy_policy_matches_training_policy(run, observations):
-    run_dir, _ = run
+    run_dir, cfg = run
     _, policy, _ = export.training_policy(run_dir)
     weights = dict(np.load(run_dir / "bundle" / export.NUMPY_FILE))
     assert str(weights["activation"]) == "elu"
     assert not np.allclose(weights["obs_mean"], 0.0)  # the normaliser was folded in
     got = export.mlp_forward(weights, observations)
     want = policy(observations)
-    assert got.shape == (N_OBS, spec.NUM_JOINTS)
+    assert got.shape == (N_OBS, Locomotion(cfg.env).action_size)
     np.testing.assert_allclose(got, want, atol=PARITY_ATOL, rtol=0)
 
 
@@ -126,3 +135,29 @@ def test_export_is_atomic_and_refuses_to_overwrite(run, tmp_path):
     assert (out / export.NUMPY_FILE).read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b"]  # no temporary directories left
     assert export.main([str(tmp_path / "not_a_run")]) == 2
+
+
+def test_run_fits_thresholds_into_the_bundle(run):
+    """train.py fits strike thresholds after the policy; the robot's tools find them."""
+    from deploy.bundle import load_bundle
+    from deploy.cli import threshold_file
+    from hantr_rl.thresholds import FEATURE_NAMES, ThresholdModel
+    from hantr_rl.training import strikes
+
+    run_dir, cfg = run
+    report = json.loads((run_dir / strikes.REPORT_FILE).read_text())
+    assert report["features"] == list(FEATURE_NAMES)
+    rows = report["held_out"]
+    assert {(r["terrain"], r["foottip_speed"], r["threshold"]) for r in rows} == {
+        ("flat", 0.3, "table6"),
+        ("flat", 0.3, "learned"),
+    }
+    assert all(r["touchdowns"] > 0 for r in rows)
+    bundle = load_bundle(run_dir / "bundle", backend="numpy")
+    assert threshold_file(run_dir / "bundle") == bundle.threshold_file
+    model = ThresholdModel.load(bundle.threshold_file)
+    np.testing.assert_array_equal(model.weights, report["weights"])
+    # The tripod gait's runtime controller takes it.
+    from deploy.runtime import TripodGaitController
+
+    TripodGaitController(threshold_model=model)

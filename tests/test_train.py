@@ -50,8 +50,19 @@ _ONLY_ACTION_RATE = [
 ]
 LEARN_OVERRIDES = [
     *_ONLY_ACTION_RATE,
+    # A strong action-rate weight and wide initial noise: the random policy pays for it every
+    # step, so a few iterations of learning show (the task's default weight is -0.01). Joint
+    # actions with the IMU: the setting these learning rates were calibrated on (measured: rsl_rl
+    # -0.24 -> -0.011 in 8 iterations; without the IMU the same rate diverged after 5, and the
+    # residual default's per-step reward moved only from -0.182 to -0.171 at a rate of 0.003).
+    # The tests check the PPO machinery, not the action space.
+    "env.reward.scales.action_rate=-0.5",
+    "policy.init_noise_std=1.0",
+    "env.action_mode=joint",
+    "env.use_imu=true",
     "policy.obs_normalization=false",
     "export_bundle=false",
+    "thresholds.enabled=false",
     "save_interval=100",
 ]
 RSL_LEARN = [
@@ -86,6 +97,7 @@ TINY = [
     "rsl_rl.num_steps_per_env=8",
     "env.episode_length=12",
     "export_bundle=false",
+    "thresholds.enabled=false",
 ]
 BRAX_PARITY_ATOL = 1e-5
 BRAX_TRAINED_ATOL = 1e-4
@@ -106,6 +118,9 @@ def _run(cfg: TrainConfig, run_dir: Path, **kw) -> list[dict[str, float]]:
 def test_config_defaults_and_overrides(tmp_path):
     cfg = load_config(REPO / "configs" / "default.yaml")
     assert cfg.algorithm == "rsl_rl" and cfg.backend == "cpu"
+    # python train.py trains TrainConfig(): the YAML restates nothing else.
+    assert cfg == TrainConfig()
+    assert cfg.env.action_mode == "residual" and not cfg.env.use_imu and cfg.thresholds.enabled
     path = tmp_path / "c.yaml"
     path.write_text("num_envs: 16\nenv:\n  terrain: rough\n")
     cfg = load_config(path, ["env.command.max_speed=0.2", "policy.actor_hidden=[64, 64]"])
@@ -128,6 +143,10 @@ def test_config_errors(tmp_path, capsys):
         load_config(None, ["algorithm=brax", "backend=mjx", "num_envs=48"])
     with pytest.raises(ConfigError, match="joint_absolute"):
         load_config(None, ["env.action_mode=joint_absolute"])
+    with pytest.raises(ConfigError, match="even number"):
+        load_config(None, ["thresholds.directions=3"])
+    with pytest.raises(ConfigError, match="terrains"):
+        load_config(None, ["thresholds.terrains=[sand]"])
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "missing.yaml")
     assert train_cli.main(["iterations=-1"]) == 2

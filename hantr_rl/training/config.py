@@ -23,6 +23,8 @@ import yaml
 
 from envs.locomotion import LocomotionConfig
 from hantr_rl.config import ConfigError, from_dict, override, parse_overrides
+from hantr_rl.gait import GaitParams
+from hantr_rl.training.strikes import StrikeFitConfig
 
 ALGORITHM_BACKENDS = {"rsl_rl": "cpu", "brax": "mjx"}
 """The backend each algorithm runs on."""
@@ -42,8 +44,10 @@ class PolicyConfig:
     activation: Literal["elu", "tanh", "relu"] = "elu"
     obs_normalization: bool = True
     """Normalise observations with running statistics (folded into the exported bundle)."""
-    init_noise_std: float = 1.0
-    """Initial standard deviation of the Gaussian action noise [action units]."""
+    init_noise_std: float = 0.3
+    """Initial standard deviation of the Gaussian action noise [action units]: 0.3 of the
+    foottip action scale (0.05 m) is 1.5 cm of foot jitter around the gait at the start (0.1 rad
+    of servo jitter for joint actions)."""
 
     def __post_init__(self) -> None:
         """Validate on the host."""
@@ -115,6 +119,26 @@ class BraxConfig:
                 raise ValueError(f"brax.{name} must be >= 1, got {getattr(self, name)}")
 
 
+TRAINING_GAIT = GaitParams(stride=0.04, descent_depth=0.01)
+"""The tripod gait under the default residual policy: shorter strides and a shallower segment C
+than ``GaitParams()``. With zero residual at 0.3 m/s on flat ground (16 robots, 7 s) it tracks
+with a speed error of 0.046 m/s against 0.115 m/s for ``GaitParams()``, whose deeper descents
+surge the body at every stride (measured; see the README)."""
+
+
+def training_task() -> LocomotionConfig:
+    """The task the default run trains on: a residual policy over the tripod gait.
+
+    The action is a foottip offset over :data:`TRAINING_GAIT`'s targets through the IKT
+    (``action_mode="residual"``): chosen over joint-space actions by measurement (README,
+    "Joint-space or residual actions"). The actor observes only what ``hantr-deploy`` can read
+    on the robot (joint ticks and regulating errors from the bus, the previous action, the
+    command, the clock, the gait's targets): ``deploy/`` has no IMU driver yet, so a policy that
+    observes gyro and gravity could not be run there.
+    """
+    return LocomotionConfig(use_imu=False, action_mode="residual", gait=TRAINING_GAIT)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """A training run: what to train, with which algorithm, how long, and where it goes."""
@@ -143,7 +167,10 @@ class TrainConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     rsl_rl: RslRlConfig = field(default_factory=RslRlConfig)
     brax: BraxConfig = field(default_factory=BraxConfig)
-    env: LocomotionConfig = field(default_factory=LocomotionConfig)
+    env: LocomotionConfig = field(default_factory=lambda: training_task())
+    """The task; by default :func:`training_task`."""
+    thresholds: StrikeFitConfig = field(default_factory=StrikeFitConfig)
+    """Adaptive strike thresholds fitted after the policy (:mod:`hantr_rl.training.strikes`)."""
 
     def __post_init__(self) -> None:
         """Validate on the host, with messages that say what to fix."""

@@ -32,8 +32,11 @@ def evaluate(
     seeds: int = 32,
     seconds: float = 20.0,
     terrain: str | None = None,
+    checkpoint: int | None = None,
 ) -> dict[str, Interval]:
     """Roll the run's policy out for ``seconds`` on ``seeds`` environments at once.
+
+    ``checkpoint`` picks a checkpoint by its completed iterations (default: the latest).
 
     Returns:
         ``speed_error`` [m/s], ``forward_speed`` [m/s] and ``falls`` [-] over the seeds.
@@ -42,7 +45,7 @@ def evaluate(
     from envs.locomotion import Locomotion
     from hantr_rl import export
 
-    cfg, policy, _ = export.training_policy(run_dir)
+    cfg, policy, _ = export.training_policy(run_dir, checkpoint)
     steps = int(round(seconds / cfg.env.ctrl_dt))
     env_cfg = dataclasses.replace(
         cfg.env,
@@ -78,9 +81,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=32, help="environments (seeds)")
     p.add_argument("--seconds", type=float, default=20.0, help="episode length [s]")
     p.add_argument("--terrain", default=None, help="terrain (default: the run's)")
+    p.add_argument(
+        "--checkpoint", type=int, default=None, help="completed iterations (default: latest)"
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     a = p.parse_args(argv)
-    res = evaluate(a.run_dir, a.speed, a.seeds, a.seconds, a.terrain)
+    try:
+        res = evaluate(a.run_dir, a.speed, a.seeds, a.seconds, a.terrain, a.checkpoint)
+    except FileNotFoundError as e:
+        p.error(str(e))
     if a.json:
         print(json.dumps({k: dataclasses.asdict(v) for k, v in res.items()}))
     else:

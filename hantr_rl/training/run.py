@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import os
 import re
 import tempfile
@@ -221,6 +222,15 @@ def train(
         brax_ppo.train(
             cfg, run_dir, resume=resume is not None, progress=progress, callback=on_iteration
         )
+    if cfg.thresholds.enabled:
+        from hantr_rl.training import strikes
+
+        path = strikes.fit_for_run(cfg.thresholds, run_dir, cfg.seed, cfg.env.ctrl_dt)
+        if progress:
+            report = json.loads((Path(run_dir) / strikes.REPORT_FILE).read_text())
+            print(f"strike thresholds fitted ({path}); held-out, learned (Table 6):")
+            for line in strikes.summary_lines(report["held_out"]):
+                print("  " + line)
     if cfg.export_bundle:
         from hantr_rl import export
 
