@@ -571,7 +571,7 @@ class PolicyController:
 
             self._gait = gait_np
             self._gait_base = gait_np.arrays(c.gait)
-            self._table6 = c.gait.threshold_ticks is None
+            self._table6 = gait_np.follows_table6(c.gait)
             self.gait_state = gait_np.init_state(self._gait_base)
             self.gait_goal = np.asarray(self.gait_state.q_goal, dtype=float)
 

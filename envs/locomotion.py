@@ -289,7 +289,7 @@ class Locomotion:
         # The gait under a residual policy, at the task's period (validated on the host here).
         self.gait_params = dataclasses.replace(cfg.gait, control_period=cfg.ctrl_dt)
         self.gait_base = gait.arrays(self.gait_params)
-        self._gait_table6 = self.gait_params.threshold_ticks is None
+        self._gait_table6 = _gait_core.follows_table6(self.gait_params)
         # Link bodies (everything but the world and the torso) for mass randomisation.
         self._link_bodies = np.asarray(idx.link_body_id).reshape(-1)
         # Foot sphere and site offsets inside the Tibia body: Tibia length changes move both

@@ -341,6 +341,19 @@ COMMAND_TREAD_FOOTTIP_SPEED = 0.1
 _MAX_STEP_FRACTION = 0.95  # of lift_height per period: GaitParams' validity bound, with margin
 
 
+def follows_table6(params: GaitParams | GaitArrays, table6: bool | None = None) -> bool:
+    """Whether :func:`command_arrays` re-reads Table 6 at the new foottip speed (host side).
+
+    ``table6`` given wins; else a :class:`GaitParams` without an explicit ``threshold_ticks``
+    follows Table 6. :class:`GaitArrays` have lost that distinction, so they need ``table6``.
+    """
+    if table6 is not None:
+        return bool(table6)
+    if not isinstance(params, GaitParams):
+        raise TypeError("command_arrays: pass table6 explicitly with GaitArrays")
+    return params.threshold_ticks is None
+
+
 def command_arrays(xp: Any, p: GaitArrays, command_xy: Any, table6: bool) -> GaitArrays:
     """The gait ``p`` set to walk at a body velocity command (traceable, branch-free).
 

@@ -29,6 +29,7 @@ from hantr_rl._gait_core import (
     GaitArrays,
     GaitParams,
     GaitState,
+    follows_table6,
     table6_threshold,
 )
 
@@ -47,6 +48,7 @@ __all__ = [
     "GaitState",
     "arrays",
     "command_arrays",
+    "follows_table6",
     "init_state",
     "leg_errors",
     "step",
@@ -73,11 +75,8 @@ def command_arrays(
     Table 6 at the new foottip speed) defaults to ``params.threshold_ticks is None`` for
     :class:`GaitParams`; pass it explicitly for :class:`GaitArrays`.
     """
-    if table6 is None:
-        if not isinstance(params, GaitParams):
-            raise TypeError("command_arrays: pass table6 explicitly with GaitArrays")
-        table6 = params.threshold_ticks is None
-    return _core.command_arrays(np, arrays(params), np.asarray(command_xy), bool(table6))
+    table6 = _core.follows_table6(params, table6)
+    return _core.command_arrays(np, arrays(params), np.asarray(command_xy), table6)
 
 
 def init_state(params: GaitParams | GaitArrays) -> GaitState:
