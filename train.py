@@ -9,6 +9,12 @@ Every setting is a key of :class:`hantr_rl.training.config.TrainConfig` (``env.*
 unknown key or a wrong type stops with a message that lists the valid keys. The run directory
 (``runs/<name>-<timestamp>/``) gets the resolved ``config.yaml``, checkpoints, TensorBoard logs
 and, at the end, the deployable ``bundle/``.
+
+If a step fails or is interrupted (training, the strike-threshold fit, the export; an error, a
+full disk, Ctrl-C), the run directory keeps its config and checkpoints, and the message names the
+step and the command that finishes the run: ``python train.py --resume RUN_DIR`` continues
+training if iterations are missing, else does only the steps that are. The exit status is then 1
+(130 after Ctrl-C); 2 for a bad configuration.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from hantr_rl.config import ConfigError
     from hantr_rl.training.config import load_config
-    from hantr_rl.training.run import train
+    from hantr_rl.training.run import RunStepError, train
 
     try:
         if args.resume is not None:
@@ -49,6 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except RunStepError as e:
+        print(f"error: {e}", file=sys.stderr)
+        # 130 is the shell's status of a process stopped by Ctrl-C (SIGINT).
+        return 130 if isinstance(e.cause, KeyboardInterrupt) else 1
     print(f"run directory: {run_dir}")
     return 0
 

@@ -236,6 +236,9 @@ class FaultConfig:
         overload_ids: IDs that report an overload.
         seed: reseed the fault-injection random numbers when these faults are set, so a test
             gets the same sequence of faulty replies every run.
+        max_faults: inject at most this many reply faults (drops, corruptions, delays) after
+            these faults are set, then answer cleanly: a transient glitch, e.g. exactly one
+            late reply. ``None``: no limit.
     """
 
     corrupt_checksum: float = 0.0
@@ -246,6 +249,7 @@ class FaultConfig:
     overheating_ids: frozenset[int] = frozenset()
     overload_ids: frozenset[int] = frozenset()
     seed: int | None = None
+    max_faults: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("corrupt_checksum", "drop_reply", "late_reply"):
@@ -254,6 +258,8 @@ class FaultConfig:
                 raise ValueError(f"{name} is a probability in 0..1, got {value}")
         if self.late_by < 0:
             raise ValueError(f"late_by must be >= 0 seconds, got {self.late_by}")
+        if self.max_faults is not None and self.max_faults < 0:
+            raise ValueError(f"max_faults must be >= 0 or None, got {self.max_faults}")
         for name in ("missing_ids", "overheating_ids", "overload_ids"):
             object.__setattr__(self, name, frozenset(getattr(self, name)))
 
@@ -570,6 +576,7 @@ class VirtualBus:
         self.lock = threading.RLock()
         self._rng = random.Random(seed)
         self._faults = faults or FaultConfig()
+        self._faults_left = self._faults.max_faults
         if self._faults.seed is not None:
             self._rng.seed(self._faults.seed)
         self._angle_limits: AngleLimits = angle_limits
@@ -606,6 +613,7 @@ class VirtualBus:
     def faults(self, faults: FaultConfig) -> None:
         with self.lock:
             self._faults = faults
+            self._faults_left = faults.max_faults
             if faults.seed is not None:
                 self._rng.seed(faults.seed)
             self._apply_forced()
@@ -633,6 +641,7 @@ class VirtualBus:
             if angle_limits is not None:
                 self._angle_limits = angle_limits
             self._faults = FaultConfig()
+            self._faults_left = None
             self._outbox.clear()
             self._parser.clear()
             self._build_servos()
@@ -884,19 +893,27 @@ class VirtualBus:
     def _emit(self, packet: bytes, due: float) -> float | None:
         """Queue a reply at ``due`` with faults applied; return when it goes, None if dropped."""
         faults, rng = self._faults, self._rng
-        if faults.drop_reply and rng.random() < faults.drop_reply:
+        if self._fault(faults.drop_reply, rng):
             self.stats.dropped += 1
             return None
-        if faults.corrupt_checksum and rng.random() < faults.corrupt_checksum:
+        if self._fault(faults.corrupt_checksum, rng):
             self.stats.corrupted += 1
             packet = packet[:-1] + bytes((packet[-1] ^ 0xFF,))
-        if faults.late_reply and rng.random() < faults.late_reply:
+        if self._fault(faults.late_reply, rng):
             self.stats.late += 1
             due += faults.late_by
         self._seq += 1
         heapq.heappush(self._outbox, (due, self._seq, packet))
         self.stats.replies += 1
         return due
+
+    def _fault(self, probability: float, rng: random.Random) -> bool:
+        """Whether to inject one fault of ``probability``, within ``max_faults``."""
+        if not probability or self._faults_left == 0 or rng.random() >= probability:
+            return False
+        if self._faults_left is not None:
+            self._faults_left -= 1
+        return True
 
     def _flush_due(self, master: int) -> None:
         with self.lock:

@@ -40,6 +40,7 @@ from brax.envs.base import Env, State, Wrapper
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
+from envs import cpu_lapack
 from envs.batch_env import BatchLocomotion
 from hantr_rl.config import to_dict
 
@@ -128,13 +129,27 @@ def _model_swapped(env: Env, model: Any) -> Iterator[Env]:
 class VmapModelWrapper(Wrapper):
     """Vectorise a one-environment ``Env``, optionally with one randomised model per environment.
 
+    On XLA:CPU a large batch runs as a ``lax.scan`` over chunks of at most
+    :func:`envs.cpu_lapack.chunk_size` environments, each chunk vmapped: jaxlib 0.10 deadlocks
+    in MJX's batched Cholesky factorisations once a batch is large enough to be split over the
+    intra-op thread pool (64 environments hung on 2 cores; see :mod:`envs.cpu_lapack`). The
+    last chunk is padded with copies of the first environments, whose results are dropped.
+    Elsewhere (GPU, TPU) and for small batches the whole batch is one ``vmap``.
+
     Args:
         env: the environment (its ``unwrapped`` env must have ``sys``).
         randomization_fn: ``f(sys) -> (batched sys, in_axes)``, called once here on the
             environment's own ``sys``; ``None`` to vmap over the state alone.
+        max_chunk: largest number of environments per vmapped call; ``None`` for
+            :func:`envs.cpu_lapack.chunk_size`'s choice (no limit off XLA:CPU).
     """
 
-    def __init__(self, env: Env, randomization_fn: RandomizationFn | None = None) -> None:
+    def __init__(
+        self,
+        env: Env,
+        randomization_fn: RandomizationFn | None = None,
+        max_chunk: int | None = None,
+    ) -> None:
         super().__init__(env)
         base = env.unwrapped
         if randomization_fn is not None and not hasattr(base, "sys"):
@@ -142,6 +157,9 @@ class VmapModelWrapper(Wrapper):
                 f"{type(base).__name__} has no 'sys' model; domain randomisation needs an env "
                 "such as envs.mjx_env.MjxLocomotion"
             )
+        if max_chunk is not None and max_chunk < 1:
+            raise ValueError(f"max_chunk must be >= 1, got {max_chunk}")
+        self.max_chunk = max_chunk
         self.batch_size: int | None = None
         """Number of environments the randomised models were drawn for; ``None`` without."""
         self._models: Any = None
@@ -154,7 +172,7 @@ class VmapModelWrapper(Wrapper):
                 if axis == 0:
                     sizes.add(int(np.shape(leaf)[0]))
 
-            jax.tree.map(note, self._in_axes, self._models, is_leaf=lambda x: x is None)
+            jax.tree.map(note, self._in_axes, self._models, is_leaf=_is_none)
             if len(sizes) != 1:
                 raise ValueError(
                     "randomization_fn must batch at least one model field along axis 0, all with "
@@ -169,29 +187,89 @@ class VmapModelWrapper(Wrapper):
                 f"of {batch}; split as many keys for randomization_fn as for reset"
             )
 
+    def chunk(self, batch: int) -> int:
+        """Environments per vmapped call for a batch of ``batch`` (``batch``: one call)."""
+        nv = getattr(getattr(self.env.unwrapped, "sys", None), "nv", None)
+        if self.max_chunk is not None:
+            return cpu_lapack.chunk_size(batch, 0, limit=self.max_chunk)
+        if nv is None:  # not an MJX model: no LAPACK calls to keep inline
+            return batch
+        return cpu_lapack.chunk_size(batch, int(nv))
+
+    def _map(self, one: Callable[..., State], *xs: Any) -> State:
+        """``one(model, *x)`` for every environment, where each ``x`` has the batch axis first."""
+        batch = int(np.shape(jax.tree.leaves(xs)[0])[0])
+        if self._models is None:
+            per_model, shared = None, None
+        else:
+            # Split the models into per-environment fields (mapped) and shared ones (closed over).
+            per_model = jax.tree.map(
+                lambda a, leaf: leaf if a == 0 else None,
+                self._in_axes,
+                self._models,
+                is_leaf=_is_none,
+            )
+            shared = jax.tree.map(
+                lambda a, leaf: None if a == 0 else leaf,
+                self._in_axes,
+                self._models,
+                is_leaf=_is_none,
+            )
+
+        def per_env(fields: Any, *x: Any) -> State:
+            if fields is None:
+                return one(None, *x)
+            model = jax.tree.map(
+                lambda a, f, s: f if a == 0 else s, self._in_axes, fields, shared, is_leaf=_is_none
+            )
+            return one(model, *x)
+
+        args = (per_model, *xs)
+        chunk = self.chunk(batch)
+        if chunk >= batch:
+            return jax.vmap(per_env)(*args)
+        n = -(-batch // chunk)
+        pad = n * chunk - batch
+
+        def split(x: jax.Array) -> jax.Array:
+            if pad:
+                x = jnp.concatenate([x, x[:pad]])
+            # Explicit shapes, not -1: some MJX fields have a zero-sized axis.
+            return x.reshape((n, chunk) + x.shape[1:])
+
+        def body(carry: None, chunk_args: tuple[Any, ...]) -> tuple[None, State]:
+            return carry, jax.vmap(per_env)(*chunk_args)
+
+        _, out = jax.lax.scan(body, None, jax.tree.map(split, args))
+        return jax.tree.map(lambda y: y.reshape((n * chunk,) + y.shape[2:])[:batch], out)
+
     def reset(self, rng: jax.Array) -> State:
         """Reset every environment: ``rng`` (B, 2) -> batched ``State``."""
         self._check(rng.shape[0])
         if self._models is None:
-            return jax.vmap(self.env.reset)(rng)
+            return self._map(lambda _, key: self.env.reset(key), rng)
 
         def one(model: Any, key: jax.Array) -> State:
             with _model_swapped(self.env.unwrapped, model):
                 return self.env.reset(key)
 
-        return jax.vmap(one, in_axes=(self._in_axes, 0))(self._models, rng)
+        return self._map(one, rng)
 
     def step(self, state: State, action: jax.Array) -> State:
         """Step every environment: batched ``state`` and ``action`` (B, A) -> batched ``State``."""
         self._check(action.shape[0])
         if self._models is None:
-            return jax.vmap(self.env.step)(state, action)
+            return self._map(lambda _, s, a: self.env.step(s, a), state, action)
 
         def one(model: Any, s: State, a: jax.Array) -> State:
             with _model_swapped(self.env.unwrapped, model):
                 return self.env.step(s, a)
 
-        return jax.vmap(one, in_axes=(self._in_axes, 0, 0))(self._models, state, action)
+        return self._map(one, state, action)
+
+
+def _is_none(x: Any) -> bool:
+    return x is None
 
 
 class EpisodeWrapper(Wrapper):

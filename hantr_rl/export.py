@@ -182,9 +182,13 @@ def onnx_from_rsl(actor: Any, path: str | Path) -> None:
     weights are stored inside the file (``external_data=False``) so that the bundle stays three
     files, and the batch axis is dynamic.
     """
+    import inspect
+
     import torch
 
-    module = actor.as_onnx(verbose=False).to("cpu").eval()
+    # rsl-rl-lib 5.5.1 requires as_onnx(verbose); 5.5.2 dropped the argument (and the prints).
+    quiet = {"verbose": False} if "verbose" in inspect.signature(actor.as_onnx).parameters else {}
+    module = actor.as_onnx(**quiet).to("cpu").eval()
     with _quiet():  # the exporter reports its stages on stdout
         torch.onnx.export(
             module,

@@ -8,8 +8,8 @@ optimizer step) leaves it at the random policy's level.
 
 The Brax test trains on two forced host devices in a subprocess (Brax pmaps over them), then
 exports the run and checks the bundle against Brax's own policy. Compiling MJX and the Brax
-training epoch on this 2-core CPU is the slow part (minutes); the subprocess uses a persistent
-JAX compilation cache under pytest's cache directory, so later runs skip most of it.
+training epoch on this 2-core CPU is the slow part (minutes); the subprocess inherits the
+suite's persistent JAX compilation cache (``conftest.py``), so later runs skip most of it.
 """
 
 from __future__ import annotations
@@ -233,14 +233,13 @@ _BRAX_SCRIPT = textwrap.dedent(
 
 
 @pytest.fixture(scope="module")
-def brax_two_devices(tmp_path_factory, request):
+def brax_two_devices(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("brax") / "run"
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     ).strip()
     env["JAX_PLATFORMS"] = "cpu"
-    env["JAX_COMPILATION_CACHE_DIR"] = str(request.config.cache.mkdir("jax-cache"))
     proc = subprocess.run(
         [sys.executable, "-c", _BRAX_SCRIPT, str(run_dir), *BRAX_LEARN],
         cwd=REPO,

@@ -128,8 +128,11 @@ def test_fault_config_validates() -> None:
 # --------------------------------------------------------------------------------------------
 # Over a pty
 # --------------------------------------------------------------------------------------------
-MARGIN = 0.040
-"""Timeout margin of the driver in the pty tests [s]."""
+MARGIN = 0.100
+"""Timeout margin of the driver in the pty tests [s]: the host's and the virtual bus's threads
+must each get the CPU within it. The suite runs on two workers on two cores, so the other core
+is always busy; a 40 ms margin let a stall turn into a NoReply that the exact error counts below
+would trip over."""
 
 
 @pytest.fixture(scope="module")
@@ -142,8 +145,6 @@ def vbus():
 def bus(vbus: VirtualBus):
     vbus.reinitialize(angle_limits="factory")
     vbus.bulk_read = True
-    # A generous margin: other processes share the 2 cores, and a stalled host must not turn
-    # into a NoReply that the exact error counts below would trip over.
     with Bus.open(vbus.path, timeout_margin=MARGIN) as b:
         yield b
 
@@ -340,12 +341,36 @@ def test_dropped_replies(vbus: VirtualBus, bus: Bus) -> None:
 
 
 def test_late_reply_recovered_by_retry(vbus: VirtualBus, bus: Bus) -> None:
-    # The first attempt gives up after MARGIN plus 1.2 ms; its reply, 1.5 MARGIN late, lands in
-    # the second attempt's window and answers the same question.
-    vbus.set_faults(late_reply=1.0, late_by=1.5 * MARGIN)
+    # Exactly one reply is late: the first attempt's, by its whole window (the modelled
+    # transaction time plus the margin) and half of it again, so the host gives up on it and
+    # retries. Where the late reply then lands (before the second attempt flushes its input,
+    # inside its window, where it answers the same question, or after it, for the next
+    # transaction to flush) depends on both threads' scheduling, and the outcome may not: one
+    # retry, one NoReply, the right value, and a clean next transaction. The only timing assumed
+    # is the fixture's, that an on-time reply arrives within MARGIN of its modelled time.
+    window = bus.timing.transaction_time(
+        len(p.read_packet(13, p.PRESENT_POSITION.address, p.PRESENT_POSITION.size)),
+        [p.packet_size(p.PRESENT_POSITION.size)],
+    )
+    window += MARGIN
+    vbus.set_faults(late_reply=1.0, late_by=1.5 * window, max_faults=1)
     assert bus.read_register(13, p.PRESENT_POSITION) == 512
     assert bus.stats.retries == 1
     assert dict(bus.stats.errors) == {"NoReply": 1}
+    assert vbus.stats.late == 1
+    assert bus.read_register(13, p.GOAL_POSITION) == 512
+    assert bus.stats.retries == 1 and dict(bus.stats.errors) == {"NoReply": 1}
+
+
+def test_fault_budget_then_clean_replies(vbus: VirtualBus, bus: Bus) -> None:
+    with pytest.raises(ValueError, match="max_faults"):
+        FaultConfig(max_faults=-1)
+    # Two dropped replies use up the budget; the third attempt (the last retry) is answered.
+    vbus.set_faults(drop_reply=1.0, max_faults=2)
+    assert bus.read_register(12, p.PRESENT_POSITION) == 512
+    assert bus.stats.retries == 2 and vbus.stats.dropped == 2
+    assert bus.ping(12) == p.NO_ERROR
+    assert vbus.stats.dropped == 2
 
 
 def test_cli_prints_the_path_first_and_stops_on_sigterm() -> None:

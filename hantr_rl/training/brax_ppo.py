@@ -20,6 +20,11 @@ and environment states internal, so ``--resume`` here warm-starts from the lates
 (same network and normaliser, continued iteration count, seed ``seed + k``), which is not
 bit-identical to an uninterrupted run; the rsl_rl path resumes exactly.
 
+On XLA:CPU, :class:`envs.wrappers.VmapModelWrapper` steps large batches of environments in
+chunks (a ``lax.scan`` of vmaps): jaxlib 0.10 deadlocks in MJX's batched Cholesky calls once a
+batch is split over the CPU thread pool (Brax PPO at 64 environments on one device hung on 2
+cores; :mod:`envs.cpu_lapack`). Forced host devices each see ``num_envs / devices``.
+
 Non-finite physics: :meth:`envs.locomotion.Locomotion.observe` ends the episode of an environment
 whose state is not finite (``done``, zero reward and observations, metric ``nan``), and
 :class:`envs.wrappers.FreshResetWrapper` restarts it from a fresh reset, so a blow-up never
@@ -126,11 +131,14 @@ def load_params(path: str | Path) -> tuple[int, Any]:
 class EpisodeTap:
     """Host-side sums over the training episodes that end, fed by ``jax.debug.callback``.
 
-    Brax's own ``log_training_metrics`` path calls ``jax.numpy`` inside its host callback,
-    which deadlocked this project's CPU runs (a 64-environment run hung on a futex after
-    compiling); this callback is numpy only. It sees every environment step of the training
-    unrolls, so :meth:`pop` gives per-iteration means over exactly the episodes that ended in
-    that iteration (sums over each episode: ``sum_reward``, ``length`` and every task metric).
+    Used instead of Brax's ``log_training_metrics`` path, whose host callback calls
+    ``jax.numpy``; this one is numpy only. (The 64-environment CPU hang once blamed on that
+    callback was jaxlib's batched LAPACK deadlocking in MJX, with or without any callback; see
+    :mod:`envs.cpu_lapack`.) It sees every environment step of the training unrolls, so
+    :meth:`pop` gives per-iteration means over exactly the episodes that ended in that iteration
+    (sums over each episode: ``sum_reward``, ``length`` and every task metric). A program with
+    a host callback is never written to JAX's persistent compilation cache, so with
+    ``brax.episode_stats`` the training epoch compiles anew in every process.
     """
 
     def __init__(self) -> None:

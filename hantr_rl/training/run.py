@@ -10,7 +10,9 @@ A run directory ``<runs_dir>/<name>-<UTC timestamp>/`` holds:
 - ``bundle/``: the deployable policy (:mod:`hantr_rl.export`) once training has ended.
 
 Every file is written atomically (temporary file in the same directory, then ``os.replace``),
-so a run killed at any moment leaves only complete files behind.
+so a run killed at any moment leaves only complete files behind. A run's steps (:data:`STEPS`:
+training, the strike-threshold fit, the export) go in order; one that fails raises
+:class:`RunStepError`, which names the step and the command that finishes the run.
 """
 
 from __future__ import annotations
@@ -173,6 +175,67 @@ def quiet_stdout(enabled: bool = True) -> Iterator[None]:
         yield
 
 
+class RunStepError(RuntimeError):
+    """A step of a run failed or was interrupted; the run directory and its checkpoints remain.
+
+    Attributes:
+        step: the step that failed: one of :data:`STEPS`.
+        run_dir: the run directory, with its ``config.yaml`` and every checkpoint saved so far.
+        finish_command: the one command that does the missing steps (and no others).
+        cause: the exception that stopped the step (``KeyboardInterrupt`` for Ctrl-C).
+    """
+
+    def __init__(self, step: str, run_dir: Path, cause: BaseException) -> None:
+        self.step, self.run_dir, self.cause = step, run_dir, cause
+        self.finish_command = f"python train.py --resume {run_dir}"
+        found = checkpoints(run_dir)
+        kept = "no checkpoint yet"
+        if found:
+            kept = f"{len(found)} checkpoint(s), the latest after {found[-1][0]} iterations"
+        if isinstance(cause, KeyboardInterrupt):
+            why = "interrupted"
+        else:
+            why = f"failed: {type(cause).__name__}: {cause}"
+        super().__init__(
+            f"step '{step}' {why}\n"
+            f"the run directory {run_dir} keeps its config and {kept}\n"
+            f"finish the run with: {self.finish_command}"
+        )
+
+
+STEPS = ("train", "thresholds", "export")
+"""A run's steps, in order: the policy, the strike thresholds (``thresholds.enabled``) and the
+bundle (``export_bundle``)."""
+
+
+def _completed(run_dir: Path) -> int:
+    found = checkpoints(run_dir)
+    return found[-1][0] if found else 0
+
+
+def _missing_steps(cfg: TrainConfig, run_dir: Path, resume: bool) -> list[str]:
+    """The steps a (resumed) run still has to do.
+
+    A resumed run whose checkpoints already hold every iteration trains no more; it starts at
+    the first enabled step whose output is missing (where a failed or interrupted run stopped).
+    Every step after one that runs runs again: its old output was made from older inputs.
+    """
+    enabled = {"train": True, "thresholds": cfg.thresholds.enabled, "export": cfg.export_bundle}
+    steps = [s for s in STEPS if enabled[s]]
+    if not resume or _completed(run_dir) < cfg.iterations:
+        return steps
+    from hantr_rl.export import CONTRACT_FILE
+    from hantr_rl.training.strikes import REPORT_FILE, THRESHOLD_FILE
+
+    done = {
+        "train": True,
+        "thresholds": all((run_dir / f).is_file() for f in (THRESHOLD_FILE, REPORT_FILE)),
+        "export": (run_dir / BUNDLE_DIR / CONTRACT_FILE).is_file(),
+    }
+    first = next((k for k, s in enumerate(steps) if not done[s]), len(steps))
+    return steps[first:]
+
+
 def train(
     cfg: TrainConfig | None = None,
     run_dir: str | Path | None = None,
@@ -182,6 +245,11 @@ def train(
     on_iteration: Callable[[int, dict[str, float]], None] | None = None,
 ) -> Path:
     """Train a new run (``cfg`` into a fresh run directory) or continue one (``resume``).
+
+    The run's :data:`STEPS` go one after the other. If one fails (an exception, a full disk,
+    Ctrl-C), the run directory keeps its config and checkpoints and :class:`RunStepError` says
+    which step failed and the command that finishes the run: ``resume`` of a run whose training
+    is complete does only the steps whose output is missing.
 
     Args:
         cfg: the configuration of a new run; ignored when resuming.
@@ -194,6 +262,9 @@ def train(
 
     Returns:
         The run directory.
+
+    Raises:
+        RunStepError: a step failed or was interrupted (its ``cause`` says how).
     """
     if resume is not None:
         run_dir = Path(resume)
@@ -212,27 +283,45 @@ def train(
             run_dir = Path(run_dir)
             (run_dir / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
             save_config(cfg, run_dir)
-    if cfg.algorithm == "rsl_rl":
-        from hantr_rl.training import rsl
+    run_dir = Path(run_dir)
+    for step in _missing_steps(cfg, run_dir, resume is not None):
+        try:
+            _run_step(step, cfg, run_dir, progress, on_iteration)
+        except (Exception, KeyboardInterrupt) as exc:
+            raise RunStepError(step, run_dir, exc) from exc
+    return run_dir
 
-        rsl.train(cfg, run_dir, resume=resume is not None, progress=progress, callback=on_iteration)
-    else:
-        from hantr_rl.training import brax_ppo
 
-        brax_ppo.train(
-            cfg, run_dir, resume=resume is not None, progress=progress, callback=on_iteration
-        )
-    if cfg.thresholds.enabled:
+def _run_step(
+    step: str,
+    cfg: TrainConfig,
+    run_dir: Path,
+    progress: bool,
+    on_iteration: Callable[[int, dict[str, float]], None] | None,
+) -> None:
+    if step == "train":
+        # A run stopped before its first checkpoint has nothing to resume from: it starts over.
+        resume = bool(checkpoints(run_dir))
+        if cfg.algorithm == "rsl_rl":
+            from hantr_rl.training import rsl
+
+            rsl.train(cfg, run_dir, resume=resume, progress=progress, callback=on_iteration)
+        else:
+            from hantr_rl.training import brax_ppo
+
+            brax_ppo.train(cfg, run_dir, resume=resume, progress=progress, callback=on_iteration)
+    elif step == "thresholds":
         from hantr_rl.training import strikes
 
         path = strikes.fit_for_run(cfg.thresholds, run_dir, cfg.seed, cfg.env.ctrl_dt)
         if progress:
-            report = json.loads((Path(run_dir) / strikes.REPORT_FILE).read_text())
+            report = json.loads((run_dir / strikes.REPORT_FILE).read_text())
             print(f"strike thresholds fitted ({path}); held-out, learned (Table 6):")
             for line in strikes.summary_lines(report["held_out"]):
                 print("  " + line)
-    if cfg.export_bundle:
+    elif step == "export":
         from hantr_rl import export
 
-        export.export_run(run_dir, Path(run_dir) / BUNDLE_DIR, overwrite=True)
-    return Path(run_dir)
+        export.export_run(run_dir, run_dir / BUNDLE_DIR, overwrite=True)
+    else:  # pragma: no cover - STEPS is closed
+        raise ValueError(f"unknown step {step!r}; expected one of {STEPS}")

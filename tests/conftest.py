@@ -1,0 +1,48 @@
+"""Suite-wide setup: a persistent JAX compilation cache shared by every test process.
+
+Most of the suite's time is XLA compiling MJX programs on the CPU. JAX can keep compiled
+programs on disk and reuse them in later processes; the cache lives in the user's cache
+directory (``$XDG_CACHE_HOME/hantr-rl/jax``, else ``~/.cache/hantr-rl/jax``), outside the
+checkout, so a fresh clone on the same machine reuses it, and independent of pytest's cache
+plugin (absent under ``-p no:cacheprovider``). ``JAX_COMPILATION_CACHE_DIR`` overrides the
+place. The variables are set before anything imports jax, and subprocesses (the Brax training
+tests) inherit them. A cached program is keyed by its HLO, the jax/jaxlib versions and the XLA
+flags, so it is reused only for the identical compilation.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def _jax_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "hantr-rl" / "jax"
+
+
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_jax_cache_dir()))
+# JAX caches only compilations longer than 1 s by default; the suite's many sub-second ones
+# (kinematics, gait steps) add up as well. Entries of every size are kept.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+# The files that take longest, slowest first (measured cold on the 2-core machine: Brax
+# training subprocesses and MJX compiles). The workers take files in collection order, so
+# starting these first keeps one long file from running alone at the end; the rest follow in
+# name order.
+SLOW_FIRST = (
+    "test_train.py",
+    "test_brax_scale.py",
+    "test_compare.py",
+    "test_env.py",
+    "test_wrappers.py",
+    "test_gait.py",
+    "test_export.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Order the collected tests: :data:`SLOW_FIRST` files first, each file's tests in order."""
+    rank = {name: k for k, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps file order
