@@ -72,9 +72,15 @@ _SCRIPT = textwrap.dedent(
     cfg = load_config(None, overrides)
     hist = []
     train(cfg, run_dir, progress=False, on_iteration=lambda i, m: hist.append([i, m]))
+    # Warm-start resume: one more iteration from the latest parameters. Its training epoch is
+    # the same program, so it comes from the persistent compilation cache.
+    resumed = []
+    train(resume=run_dir, resume_overrides=[f"iterations={cfg.iterations + 1}"],
+          progress=False, on_iteration=lambda i, m: resumed.append(i))
     chunk = cpu_lapack.chunk_size(cfg.num_envs, make_env(cfg).sys.nv)
     with open(run_dir + "/test_result.json", "w") as f:
-        json.dump({"devices": jax.local_device_count(), "history": hist, "chunk": chunk}, f)
+        json.dump({"devices": jax.local_device_count(), "history": hist, "chunk": chunk,
+                   "resumed": resumed}, f)
     """
 )
 
@@ -117,7 +123,8 @@ def test_brax_64_envs_one_device_finishes(tmp_path):
         assert result["chunk"] < NUM_ENVS  # the chunked path is what ran
     assert [i for i, _ in result["history"]] == list(range(ITERATIONS))
     assert all(np.isfinite(m["value_loss"]) for _, m in result["history"])
-    assert [k for k, _ in checkpoints(run_dir)] == list(range(ITERATIONS + 1))
+    assert result["resumed"] == [ITERATIONS]  # the resumed run counts on from the checkpoint
+    assert [k for k, _ in checkpoints(run_dir)] == list(range(ITERATIONS + 2))
 
 
 # ---------------------------------------------------------------------------- chunking

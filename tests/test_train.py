@@ -114,6 +114,84 @@ def _run(cfg: TrainConfig, run_dir: Path, **kw) -> list[dict[str, float]]:
     return history
 
 
+# The Brax section comes first: its subprocess is the suite's longest test, and a worker runs
+# a file's tests in order, so starting it first keeps it off the suite's critical path.
+# ------------------------------------------------------------------------------- brax
+_BRAX_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    from hantr_rl.training.config import load_config
+    from hantr_rl.training.run import train
+    run_dir, overrides = sys.argv[1], sys.argv[2:]
+    hist = []
+    cfg = load_config(None, overrides)
+    train(cfg, run_dir, progress=False, on_iteration=lambda i, m: hist.append(m))
+    with open(run_dir + "/test_result.json", "w") as f:
+        json.dump({"devices": jax.local_device_count(), "history": hist}, f)
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def brax_two_devices(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("brax") / "run"
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run(
+        [sys.executable, "-c", _BRAX_SCRIPT, str(run_dir), *BRAX_LEARN],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return run_dir, json.loads((run_dir / "test_result.json").read_text())
+
+
+def test_brax_learns_on_two_devices(brax_two_devices):
+    run_dir, result = brax_two_devices
+    assert result["devices"] == 2
+    rewards = [h["reward"] / h["ep_len"] for h in result["history"] if "reward" in h]
+    assert len(rewards) >= 8, result["history"]
+    assert np.mean(rewards[-2:]) > rewards[0] + LEARN_MARGIN, rewards
+    assert all(h["nan"] == 0 for h in result["history"] if "nan" in h)
+    # Warm-start resume is tested in tests/test_brax_scale.py: this run's episode statistics
+    # come through a host callback, which keeps its programs out of JAX's persistent cache, so
+    # a resume here would compile the two-device training epoch a second time.
+    assert [k for k, _ in checkpoints(run_dir)] == list(range(15))
+
+
+def _check_brax_bundle(run_dir: Path, out: Path, atol: float, rtol: float = 0.0) -> None:
+    from hantr_rl import export
+
+    export.export_run(run_dir, out)
+    _, policy, _ = export.training_policy(run_dir)
+    weights = dict(np.load(out / export.NUMPY_FILE))
+    obs = np.random.default_rng(1).normal(size=(1000, weights["W0"].shape[0])).astype(np.float32)
+    want = policy(obs)
+    np.testing.assert_allclose(export.mlp_forward(weights, obs), want, atol=atol, rtol=rtol)
+    ort = pytest.importorskip("onnxruntime")
+    sess = ort.InferenceSession(str(out / export.ONNX_FILE))
+    np.testing.assert_allclose(sess.run(["actions"], {"obs": obs})[0], want, atol=atol, rtol=rtol)
+
+
+def test_brax_bundle_matches_brax_policy(brax_two_devices, tmp_path):
+    run_dir, _ = brax_two_devices
+    # The network as initialised (weights of the usual scale): the bundle's tolerance.
+    first = tmp_path / "first"
+    (first / "checkpoints").mkdir(parents=True)
+    shutil.copy(run_dir / "config.yaml", first / "config.yaml")
+    shutil.copy(run_dir / "checkpoints" / "params_0.pkl", first / "checkpoints")
+    _check_brax_bundle(first, tmp_path / "bundle0", BRAX_PARITY_ATOL)
+    # The trained one: see BRAX_TRAINED_ATOL.
+    _check_brax_bundle(run_dir, tmp_path / "bundle", BRAX_TRAINED_ATOL, BRAX_TRAINED_RTOL)
+
+
 # ------------------------------------------------------------------------------- config
 def test_config_defaults_and_overrides(tmp_path):
     cfg = load_config(REPO / "configs" / "default.yaml")
@@ -209,81 +287,3 @@ def test_rsl_rl_resume_is_exact(tmp_path):
     )
     np.testing.assert_array_equal(a["env_state"]["obs"]["state"], b["env_state"]["obs"]["state"])
     assert torch.equal(a["torch_rng"], b["torch_rng"])
-
-
-# ------------------------------------------------------------------------------- brax
-_BRAX_SCRIPT = textwrap.dedent(
-    """
-    import json, sys
-    import jax
-    from hantr_rl.training.config import load_config
-    from hantr_rl.training.run import train
-    run_dir, overrides = sys.argv[1], sys.argv[2:]
-    hist, resumed = [], []
-    cfg = load_config(None, overrides)
-    train(cfg, run_dir, progress=False, on_iteration=lambda i, m: hist.append(m))
-    # Warm-start resume: two more iterations from the latest parameters.
-    train(resume=run_dir, resume_overrides=[f"iterations={cfg.iterations + 2}"],
-          progress=False, on_iteration=lambda i, m: resumed.append(i))
-    with open(run_dir + "/test_result.json", "w") as f:
-        json.dump({"devices": jax.local_device_count(), "history": hist,
-                   "resumed": resumed}, f)
-    """
-)
-
-
-@pytest.fixture(scope="module")
-def brax_two_devices(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("brax") / "run"
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    ).strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    proc = subprocess.run(
-        [sys.executable, "-c", _BRAX_SCRIPT, str(run_dir), *BRAX_LEARN],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=1200,
-    )
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return run_dir, json.loads((run_dir / "test_result.json").read_text())
-
-
-def test_brax_learns_on_two_devices(brax_two_devices):
-    run_dir, result = brax_two_devices
-    assert result["devices"] == 2
-    rewards = [h["reward"] / h["ep_len"] for h in result["history"] if "reward" in h]
-    assert len(rewards) >= 8, result["history"]
-    assert np.mean(rewards[-2:]) > rewards[0] + LEARN_MARGIN, rewards
-    assert all(h["nan"] == 0 for h in result["history"] if "nan" in h)
-    assert [k for k, _ in checkpoints(run_dir)] == list(range(17))
-    assert result["resumed"] == [14, 15]  # the resumed run counts on from the checkpoint
-
-
-def _check_brax_bundle(run_dir: Path, out: Path, atol: float, rtol: float = 0.0) -> None:
-    from hantr_rl import export
-
-    export.export_run(run_dir, out)
-    _, policy, _ = export.training_policy(run_dir)
-    weights = dict(np.load(out / export.NUMPY_FILE))
-    obs = np.random.default_rng(1).normal(size=(1000, weights["W0"].shape[0])).astype(np.float32)
-    want = policy(obs)
-    np.testing.assert_allclose(export.mlp_forward(weights, obs), want, atol=atol, rtol=rtol)
-    ort = pytest.importorskip("onnxruntime")
-    sess = ort.InferenceSession(str(out / export.ONNX_FILE))
-    np.testing.assert_allclose(sess.run(["actions"], {"obs": obs})[0], want, atol=atol, rtol=rtol)
-
-
-def test_brax_bundle_matches_brax_policy(brax_two_devices, tmp_path):
-    run_dir, _ = brax_two_devices
-    # The network as initialised (weights of the usual scale): the bundle's tolerance.
-    first = tmp_path / "first"
-    (first / "checkpoints").mkdir(parents=True)
-    shutil.copy(run_dir / "config.yaml", first / "config.yaml")
-    shutil.copy(run_dir / "checkpoints" / "params_0.pkl", first / "checkpoints")
-    _check_brax_bundle(first, tmp_path / "bundle0", BRAX_PARITY_ATOL)
-    # The trained one: see BRAX_TRAINED_ATOL.
-    _check_brax_bundle(run_dir, tmp_path / "bundle", BRAX_TRAINED_ATOL, BRAX_TRAINED_RTOL)
