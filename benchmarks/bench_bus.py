@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 
 from deploy import protocol as p
+from deploy import schedule as bus_schedule
 from deploy.bus import Bus, read_schedule
 from deploy.virtual_bus import VirtualBus
 from hantr_rl import spec
@@ -42,6 +43,8 @@ def modelled(timing: p.WireTiming) -> dict[str, float]:
         "BULK_READ of 24": timing.bulk_read_time([POSITION.size] * spec.NUM_JOINTS),
         "SYNC_WRITE of 24 goals": timing.sync_write_time(spec.NUM_JOINTS, 2),
         "one READ": read,
+        "thesis cycle: 24 x (WRITE + READ)": spec.NUM_JOINTS
+        * (timing.write_time(2, reply=False) + timing.read_time(bus_schedule.FEEDBACK_LENGTH)),
     }
 
 
@@ -58,6 +61,9 @@ def print_model() -> None:
     print(f"  one SYNC_WRITE of 24 goals            {ms(sync)}")
     print(f"  cycle, single READs + SYNC_WRITE      {ms(cost['24 single READs'] + sync)}")
     print(f"  cycle, BULK_READ + SYNC_WRITE         {ms(cost['BULK_READ of 24'] + sync)}")
+    print(
+        f"  thesis loop, 24 x (WRITE + READ)      {ms(cost['thesis cycle: 24 x (WRITE + READ)'])}"
+    )
     print(f"  thesis: all 24 servos read            {ms(THESIS_ALL_24_READS)}")
     print(f"  thesis: control period                {ms(spec.CONTROL_PERIOD)}")
     print()
@@ -99,6 +105,7 @@ def print_measured(cycles: int) -> None:
     bulk = [(i, POSITION.address, POSITION.size) for i in spec.SERVO_IDS]
     with VirtualBus(usb_latency=1e-3) as vbus, Bus.open(vbus.path, usb_latency=1e-3) as bus:
         bus.set_return_delay(0.0)
+        bus.set_status_return_level(1)  # as the runtime: WRITEs unanswered
         assert bus.supports_bulk_read()
         femurs = read_schedule(cost["6 Femur READs"] + 1e-9, fast)
         cases: list[tuple[str, Callable[[], object], float]] = [
@@ -119,6 +126,17 @@ def print_measured(cycles: int) -> None:
                 "SYNC_WRITE of 24 goals",
                 lambda: bus.write_goal_positions(goals),
                 cost["SYNC_WRITE of 24 goals"],
+            ),
+            (
+                "thesis cycle: 24 x (WRITE + READ)",
+                lambda: [
+                    (
+                        bus.write(i, p.GOAL_POSITION.address, p.GOAL_POSITION.encode(512)),
+                        bus.read(i, bus_schedule.FEEDBACK_SPAN[0], bus_schedule.FEEDBACK_LENGTH),
+                    )
+                    for i in bus_schedule.femur_first_order()
+                ],
+                cost["thesis cycle: 24 x (WRITE + READ)"],
             ),
             (
                 "cycle: BULK_READ + SYNC_WRITE",

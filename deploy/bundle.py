@@ -9,7 +9,9 @@ A bundle is a directory written by :mod:`hantr_rl.export`:
   "size", "scale", "description"}]}, "action": {"mode": "joint" | "foottip" | "residual" |
   "joint_absolute", "size", "scale", "clip"}, "command": {"max_speed" [m/s], "max_yaw_rate"
   [rad/s]}, "gait_phase": {"frequency" [Hz]}, "gait" (``residual`` only: the tripod gait's
-  ``GaitParams`` fields, SI units), "threshold_model", "policy": {"onnx", "numpy"}}``;
+  ``GaitParams`` fields, SI units), "bus_schedule" (when the simulator wrote each goal and read
+  each joint, :meth:`deploy.schedule.BusSchedule.to_json`; ``hantr-deploy`` runs the same one),
+  "threshold_model", "policy": {"onnx", "numpy"}}``;
 * ``policy.npz``: the actor MLP with the observation normalisation folded in: ``obs_mean``,
   ``obs_std``, ``W0, b0, W1, b1, ...`` (``W`` shaped (in, out)) and ``activation`` ("elu",
   "tanh" or "relu"); the last layer is linear and gives the action mean;
@@ -44,6 +46,7 @@ import numpy as np
 from hantr_rl import kinematics_np, spec
 
 from .runtime import ControlInput
+from .schedule import BusSchedule
 
 FORMAT: Final = "hantr-bundle"
 SUPPORTED_VERSIONS: Final = (1,)
@@ -109,6 +112,9 @@ class Contract:
     gait_frequency: float
     gait: Any
     """``residual`` policies: the gait under them (``hantr_rl.gait_np.GaitParams``), else None."""
+    bus_schedule: BusSchedule | None
+    """When the training simulator wrote each goal and read each joint (:mod:`deploy.schedule`);
+    None for bundles exported before the contract named it (the ``runtime`` schedule then)."""
     threshold_model: str | None
     """File name of the learned strike thresholds in the bundle, or None."""
     policy_files: dict[str, str]
@@ -231,6 +237,7 @@ def parse_contract(data: dict[str, Any]) -> Contract:
         max_yaw_rate=float(_get(cmd, "max_yaw_rate", "command.")),
         gait_frequency=float(_get(_get(data, "gait_phase", ""), "frequency", "gait_phase.")),
         gait=gait,
+        bus_schedule=_bus_schedule(data, period),
         threshold_model=_file_name(data.get("threshold_model"), "threshold_model"),
         policy_files=dict(_get(data, "policy", "")),
         versions=dict(data.get("versions", {})),
@@ -246,6 +253,22 @@ def _file_name(value: Any, key: str) -> str | None:
             f"contract.json: {key!r} must be a file name in the bundle, got {value!r}"
         )
     return value
+
+
+def _bus_schedule(data: dict[str, Any], period: float) -> BusSchedule | None:
+    """The contract's bus schedule, validated against its control period."""
+    if "bus_schedule" not in data:
+        return None
+    try:
+        schedule = BusSchedule.from_json(data["bus_schedule"])
+    except ValueError as e:
+        raise BundleError(f"contract.json: 'bus_schedule' is not valid: {e}") from e
+    if not math.isclose(schedule.period, period, rel_tol=1e-9):
+        raise BundleError(
+            f"contract.json: bus_schedule.period {schedule.period} differs from control_period"
+            f" {period}; re-export the bundle"
+        )
+    return schedule
 
 
 def _gait_params(data: dict[str, Any], period: float) -> Any:

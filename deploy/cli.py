@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hantr_rl import spec
+
 from . import protocol as p
 from .bus import Bus, BusError
 from .runtime import (
@@ -40,6 +42,7 @@ from .runtime import (
     stop_on_signals,
 )
 from .safety import SafetyLimits
+from .schedule import SCHEDULES
 
 EXIT_OK, EXIT_SAFETY, EXIT_USAGE = 0, 1, 2
 
@@ -118,6 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--no-bulk-read", action="store_true", help="never use BULK_READ")
     ap.add_argument(
+        "--bus-schedule",
+        choices=SCHEDULES,
+        default=None,
+        help="runtime: read, decide, SYNC_WRITE (the default); thesis: each servo's WRITE then"
+        " READ, Femurs first, in the thesis's 50 ms loop (deploy.schedule)",
+    )
+    ap.add_argument(
         "--usb-latency-ms",
         type=float,
         default=p.DEFAULT_USB_LATENCY * 1e3,
@@ -142,6 +152,15 @@ def _controller(args: argparse.Namespace, rate: float | None) -> tuple[Controlle
                 f"the policy was trained at {1.0 / period:g} Hz; --rate {rate:g} would change"
                 " its dynamics: drop --rate or re-export"
             )
+        trained = bundle.contract.bus_schedule
+        trained_name = "runtime" if trained is None else trained.name
+        if args.bus_schedule is not None and args.bus_schedule != trained_name:
+            raise ValueError(
+                f"the policy was trained under the {trained_name!r} bus schedule;"
+                f" --bus-schedule {args.bus_schedule} would change when its observations are"
+                " read: drop --bus-schedule or re-export"
+            )
+        args.bus_schedule = trained_name
         return PolicyController(bundle), 1.0 / period
     rate = DEFAULT_RATE_HZ if rate is None else rate
     if args.gait == "tripod":
@@ -184,8 +203,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.duration is not None and not args.duration > 0:
         ap.error(f"--duration must be positive [s], got {args.duration}")
     try:
-        controller, rate = _controller(args, args.rate)
+        rate = args.rate
+        if rate is None and args.bus_schedule == "thesis":
+            rate = 1.0 / spec.CONTROL_PERIOD  # the thesis's loop
+        controller, rate = _controller(args, rate)
+        schedule = {} if args.bus_schedule is None else {"bus_schedule": args.bus_schedule}
         config = RuntimeConfig(
+            **schedule,
             rate=rate,
             limits=_limits(controller),
             command=args.command,

@@ -7,14 +7,21 @@
    BULK_READ, read every servo once and check temperature and supply voltage
    (:class:`StartupError`), write the present pose as the goal, torque on, and ramp to the
    controller's home pose over ``home_ramp_time`` (about 2 s).
-2. **Loop** (:meth:`Runtime.loop`) at ``rate`` Hz on ``time.monotonic()``: read the servos (one
-   BULK_READ when the probe says they answer it, else single READs planned by
-   :func:`deploy.bus.read_schedule`: every leg's Femur each cycle, the other joints round-robin
-   in the bus time left), ask :class:`deploy.safety.SafetyMonitor` whether to run, hold or stop,
-   run the :class:`Controller`, pass its goal through the one :class:`deploy.safety.SafetyFilter`,
-   SYNC_WRITE the goal ticks, log a CSV row, sleep to the next deadline. A cycle that ends after
-   its deadline counts as an overrun and the schedule restarts from now (no burst of catch-up
-   cycles).
+2. **Loop** (:meth:`Runtime.loop`) at ``rate`` Hz on ``time.monotonic()``, on one of the bus
+   schedules of :mod:`deploy.schedule` (``bus_schedule``):
+
+   - ``runtime`` (default): read the servos (one BULK_READ when the probe says they answer it,
+     else single READs planned by :func:`deploy.bus.read_schedule`: every leg's Femur each
+     cycle, the other joints round-robin in the bus time left), ask
+     :class:`deploy.safety.SafetyMonitor` whether to run, hold or stop, run the
+     :class:`Controller`, pass its goal through the one :class:`deploy.safety.SafetyFilter`,
+     SYNC_WRITE the goal ticks;
+   - ``thesis``: decide on the last cycle's reading as above, then servo by servo, Femurs
+     first, WRITE its goal and READ it right after (thesis 3.2.3, 4.2.1), so the reading shows
+     the regulating error before the servo removes it;
+
+   then log a CSV row and sleep to the next deadline. A cycle that ends after its deadline
+   counts as an overrun and the schedule restarts from now (no burst of catch-up cycles).
 3. **Shutdown** (:meth:`Runtime.shutdown`), always (end of the run, Ctrl-C, SIGTERM, a safety
    stop, an exception): ramp to the sit pose, torque off. A second Ctrl-C skips the ramp.
 
@@ -49,6 +56,7 @@ import numpy as np
 from hantr_rl import poses, spec
 
 from . import protocol as p
+from . import schedule as bus_schedule
 from .bus import Bus, BusError, read_schedule
 from .safety import Action, Assessment, SafetyFilter, SafetyLimits, SafetyMonitor, describe_servos
 
@@ -64,10 +72,8 @@ SIT_RAMP_TIME: Final = 2.0
 READ_BUDGET: Final = 0.6
 """Share of the control period the loop may spend reading servos [-]; the rest is compute,
 the goal SYNC_WRITE and slack for a non-real-time OS (the thesis's reason for its margin)."""
-FEEDBACK_SPAN: Final = (p.PRESENT_POSITION.address, p.PRESENT_TEMPERATURE.end)
-"""Control-table bytes read from each servo each cycle: position, speed, load, voltage,
-temperature (addresses 36..43), so the watchdog and the thermal check see every reading."""
-_FEEDBACK_LEN: Final = FEEDBACK_SPAN[1] - FEEDBACK_SPAN[0]
+FEEDBACK_SPAN: Final = bus_schedule.FEEDBACK_SPAN
+_FEEDBACK_LEN: Final = bus_schedule.FEEDBACK_LENGTH
 _LOAD_UNIT: Final = 1.0 / 0x3FF  # Present Load: fraction of the maximum torque per unit
 
 
@@ -281,6 +287,32 @@ class FeedbackReader:
                 cycles = math.ceil(len(self.rotating) / max(self._rotating_rate, 0.5))
                 rot = [self._index[sid] for sid in self.rotating]
                 self._allowance[rot] = cycles * self.period
+        return self._reading(fresh)
+
+    def write_then_read(self, goals: dict[int, int], order: Sequence[int]) -> Reading:
+        """The thesis's bus cycle: each servo's WRITE of its goal, then its READ.
+
+        For each servo of ``order``, WRITE its goal [ticks], then READ its feedback right after.
+        Never raises a BusError: a failed WRITE or READ is counted in :attr:`failures` and the
+        next servo goes on.
+        """
+        fresh = np.zeros(len(self.ids), dtype=bool)
+        reg = p.GOAL_POSITION
+        for sid in order:
+            if sid not in self._index:
+                continue
+            try:
+                self.bus.write(sid, reg.address, reg.encode(int(goals[sid])))
+                payload = self.bus.read(sid, FEEDBACK_SPAN[0], _FEEDBACK_LEN)
+            except BusError as exc:
+                self.failures += 1
+                log.debug("write then read of servo %d failed: %s", sid, exc)
+                continue
+            self._store(sid, payload, self.clock())
+            fresh[self._index[sid]] = True
+        return self._reading(fresh)
+
+    def _reading(self, fresh: np.ndarray) -> Reading:
         now = self.clock()
         return Reading(
             t=now,
@@ -576,6 +608,10 @@ class RuntimeConfig:
             writes cost no reply), None to leave it.
         use_bulk_read: True/False to force, None to probe at start-up.
         read_budget: share of the period for single READs [-].
+        bus_schedule: ``"runtime"`` (read, decide, SYNC_WRITE) or ``"thesis"`` (decide, then
+            each servo's WRITE and READ in turn, Femurs first; 24 servos take about 48 ms, so
+            it needs a rate of at most 20 Hz, the thesis's 50 ms loop). See
+            :mod:`deploy.schedule`; a bundle's thresholds say which one they were made for.
         command: velocity command (vx [m/s], vy [m/s], yaw rate [rad/s]).
         dry_run: never switch torque on or write goals; print what would be commanded.
         print_every: dry-run print interval [s].
@@ -590,6 +626,7 @@ class RuntimeConfig:
     status_return_level: int | None = 1
     use_bulk_read: bool | None = None
     read_budget: float = READ_BUDGET
+    bus_schedule: str = "runtime"
     command: tuple[float, float, float] = (0.0, 0.0, 0.0)
     dry_run: bool = False
     print_every: float = 0.5
@@ -612,6 +649,16 @@ class RuntimeConfig:
             p.STATUS_RETURN_LEVEL.check(self.status_return_level)
             if self.status_return_level == 0:
                 raise ValueError("status_return_level 0 silences READs: the runtime needs 1 or 2")
+        try:
+            self.schedule  # noqa: B018 - validates the schedule at this rate
+        except ValueError as exc:
+            msg = f"bus_schedule {self.bus_schedule!r} at {self.rate:g} Hz: {exc}"
+            raise ValueError(msg) from None
+
+    @property
+    def schedule(self) -> bus_schedule.BusSchedule:
+        """The bus schedule model of this loop (:func:`deploy.schedule.named`)."""
+        return bus_schedule.named(self.bus_schedule, self.period)
 
     @property
     def period(self) -> float:
@@ -682,6 +729,7 @@ class Runtime:
             raise ValueError(f"need {spec.NUM_JOINTS} servo IDs, got {len(self.ids)}")
         self.clock, self.sleep, self.out = clock, sleep, out
         self.period = self.config.period
+        self._schedule = self.config.schedule
         self.filter = SafetyFilter(self.config.limits, self.period)
         self.monitor = SafetyMonitor(self.config.limits)
         self.sit = sit_pose() if self.config.sit is None else np.asarray(self.config.sit, float)
@@ -759,7 +807,9 @@ class Runtime:
         # Temperature and voltage flags must not hide the data: the monitor judges the values.
         bus.ignored_errors |= p.StatusError.OVERHEATING | p.StatusError.INPUT_VOLTAGE
         bulk = cfg.use_bulk_read
-        if bulk is None:
+        if cfg.bus_schedule == "thesis":
+            bulk = False  # the thesis's loop reads each servo right after its WRITE
+        elif bulk is None:
             bulk = bus.supports_bulk_read(self.ids[0])
         self.summary.bulk_read = bool(bulk)
         self.reader = FeedbackReader(
@@ -846,21 +896,32 @@ class Runtime:
     ) -> None:
         """One cycle: read, decide, filter, write, log, sleep to the deadline."""
         assert self.reader is not None
+        thesis = self.config.bus_schedule == "thesis"
         t0 = self.clock()
-        reading = self.reader.read()
-        self.reading = reading
+        if thesis:  # decide on the last cycle's reading, then write and read servo by servo
+            assert self.reading is not None
+            reading = self.reading
+        else:
+            reading = self.reader.read()
+            self.reading = reading
         t_read = self.clock()
         goal, action, note = decide(reading)
         safe = self.filter.filter(goal)
         ticks = self.filter.goal_ticks()
         t_compute = self.clock()
-        if not self.config.dry_run:
+        goals = dict(zip(self.ids, ticks.tolist(), strict=True))
+        if thesis:
+            if self.config.dry_run:
+                self.reading = self.reader.read(self.ids)
+            else:  # failed transactions are counted by the reader, never raised
+                self.reading = self.reader.write_then_read(goals, self._schedule.order)
+        elif not self.config.dry_run:
             try:
-                self.bus.write_goal_positions(dict(zip(self.ids, ticks.tolist(), strict=True)))
+                self.bus.write_goal_positions(goals)
             except BusError:
                 if not tolerate_bus_errors:
                     raise
-        elif t_compute - self._last_print >= self.config.print_every:
+        if self.config.dry_run and t_compute - self._last_print >= self.config.print_every:
             self._last_print = t_compute
             self.out(
                 f"{self.phase} t={t0:.2f} would command [deg]: "

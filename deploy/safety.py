@@ -35,10 +35,6 @@ TEMPERATURE_WARN_MARGIN: Final = 10.0
 """Warn this far below the servo's temperature limit [deg C]."""
 TEMPERATURE_STOP_MARGIN: Final = 5.0
 """Stop this far below the servo's temperature limit, before the firmware cuts torque [deg C]."""
-LITHIUM_CELL_MAX_VOLTAGE: Final = 4.2
-"""A fully charged lithium-ion or lithium-polymer cell [V]."""
-PACK_CELLS: Final = 3
-"""Cells in series in HAntR's battery (11.1 V nominal, thesis 4.3.1)."""
 DEFAULT_HOLD_AFTER: Final = 0.25
 """Feedback older than this makes the runtime hold its last safe goal [s]."""
 DEFAULT_STOP_AFTER: Final = 1.0
@@ -84,7 +80,7 @@ class SafetyLimits:
     temperature_warn: float = spec.AX12_TEMPERATURE_LIMIT - TEMPERATURE_WARN_MARGIN
     temperature_stop: float = spec.AX12_TEMPERATURE_LIMIT - TEMPERATURE_STOP_MARGIN
     voltage_min: float = spec.AX12_VOLTAGE_MIN
-    voltage_max: float = PACK_CELLS * LITHIUM_CELL_MAX_VOLTAGE
+    voltage_max: float = spec.PACK_MAX_VOLTAGE
     hold_after: float = DEFAULT_HOLD_AFTER
     stop_after: float = DEFAULT_STOP_AFTER
 

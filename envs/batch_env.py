@@ -8,7 +8,7 @@ and vmapped over the batch, with the AX-12A torque law evaluated in numpy before
 The simulator is stateful, so this backend is a stateful vectorised environment (the interface
 rsl_rl's ``VecEnv`` and the benchmark use): :meth:`BatchLocomotion.reset` and
 :meth:`BatchLocomotion.step` act on all environments at once and reset finished ones
-automatically. Each environment slot keeps its randomised model for the run; servo and latency
+automatically. Each environment slot keeps its randomised model for the run; servo and read-delay
 draws are made anew at every reset. A physics blow-up (non-finite state, or MuJoCo's own error)
 ends that environment's episode, is counted in :attr:`BatchLocomotion.nan_resets`, and never
 reaches the observations.
@@ -226,24 +226,28 @@ class BatchLocomotion:
             )
         info = self.info
         goal = np.asarray(self._control_fn(info, action), np.float64)
-        servo_info = {"servo_gain": info["servo_gain"], "servo_torque": info["servo_torque"]}
-        read_q = self._qpos[:, self._qadr].copy()
+        servo_info = {
+            "servo_gain": info["servo_gain"],
+            "servo_torque": info["servo_torque"],
+            "supply_voltage": np.asarray(info["supply_voltage"])[:, None],
+        }
+        previous = {"goal": np.asarray(info["goal"], np.float64)}
+        weights = task.read_weights(info, xp=np)  # (n + 1, N, 24): the bus reading
+        read_q = weights[0] * self._qpos[:, self._qadr]
         tsq = np.zeros(self.num_envs)
-        read_at = np.asarray(info["read_substep"])
         failed = np.zeros(self.num_envs, bool)
         warnings_before = self.batch.warning[:, _BAD_STATE_WARNINGS, 1].sum(axis=1)
         for k in range(task.n_substeps):
             q = self._qpos[:, self._qadr]
             qd = self._qvel[:, self._dadr]
-            tau = task.servo(servo_info, goal, q, qd, xp=np)
+            tau = task.servo(servo_info, task.substep_goal(previous, goal, k, xp=np), q, qd, xp=np)
             tsq += np.sum(tau * tau, axis=-1)
             self._ctrl[:, self._act] = tau
             try:
                 self.batch.step()
             except mujoco.batch.SimulationError as e:
                 failed[e.ids] = True
-            now = read_at == k
-            read_q[now] = self._qpos[now][:, self._qadr]
+            read_q += weights[k + 1] * self._qpos[:, self._qadr]
         # MuJoCo resets a simulation whose state became non-finite (with a warning) instead of
         # raising: count those as blow-ups too, or they would silently teleport the robot.
         failed |= self.batch.warning[:, _BAD_STATE_WARNINGS, 1].sum(axis=1) > warnings_before

@@ -11,9 +11,13 @@ One control step of ``ctrl_dt`` is ``n_substeps`` physics steps of ``sim_dt``:
    through the JAX inverse kinematics), clipped to the joint limits and the Coxa cable limit.
 2. Before every physics step the AX-12A torque law :func:`envs.servo.servo_torque` turns goal,
    angle and velocity into joint torques (:meth:`Locomotion.servo`).
-3. The joints are "read" ``read_latency`` before the end of the step, quantised to AX-12A ticks,
-   as the real bus returns them; :meth:`Locomotion.observe` builds observations, the reward
-   terms, termination and metrics from that reading and the physics state.
+   Each servo follows its new goal from the instant the bus schedule writes it
+   (:mod:`deploy.schedule`, ``bus_schedule``: the runtime's SYNC_WRITE, or the thesis's WRITE
+   of each servo in turn), the previous goal before that.
+3. Each joint is "read" at the instant the schedule samples it (plus the episode's
+   ``read_delay``), interpolated between physics steps and quantised to AX-12A ticks, as the
+   real bus returns it; :meth:`Locomotion.observe` builds observations, the reward terms,
+   termination and metrics from that reading and the physics state.
 
 Observations (a dict, as MuJoCo Playground and Brax use): ``"state"`` holds only what the robot
 has (joint ticks, regulating errors in ticks, previous action, command, gait phase, optionally
@@ -33,6 +37,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from deploy import schedule as bus
 from envs import hantr_model
 from envs.servo import ServoParams, servo_torque
 from hantr_rl import _gait_core, gait, kinematics, spec
@@ -119,10 +124,15 @@ class RandomizationConfig:
     """Per-leg change of Tibia length [m] (the built robot's tubes were cut unevenly)."""
     servo_gain_scale: tuple[float, float] = (0.8, 1.25)
     """Per-joint scale on the servo stiffness (its compliance slope) [-]."""
-    servo_torque_scale: tuple[float, float] = (0.85, 1.0)
-    """Per-joint scale on the stall torque (battery voltage, wear) [-]."""
-    read_latency: tuple[float, float] = (0.002, 0.012)
-    """Age of the joint reading at the end of a control step [s]."""
+    servo_torque_scale: tuple[float, float] = (0.9, 1.0)
+    """Per-joint scale on the stall torque: wear and the spread between servos [-] (the supply
+    is ``supply_voltage``)."""
+    supply_voltage: tuple[float, float] = spec.PACK_VOLTAGE_RANGE
+    """The servos' supply [V], one draw per episode for all 24 (one pack): a charged 3-cell pack
+    down to 3.33 V a cell. Scales stall torque and no-load speed; nominal 11.1 V."""
+    read_delay: tuple[float, float] = (0.0, 0.002)
+    """Extra delay of every position sample behind the bus schedule's wire model [s] (adapter
+    and operating-system jitter); 0 when randomisation is off."""
 
 
 ACTION_MODES = ("joint", "foottip", "residual", "joint_absolute")
@@ -139,6 +149,11 @@ class LocomotionConfig:
     """Physics step [s]."""
     episode_length: int = 1000
     """Control steps per episode (20 s at 50 Hz)."""
+    bus_schedule: Literal["runtime", "thesis"] = "runtime"
+    """When each servo's goal is written and its position read within a control step
+    (:mod:`deploy.schedule`): ``runtime``, hantr-deploy's BULK_READ, decide, SYNC_WRITE at
+    50 Hz; ``thesis``, the thesis's WRITE then READ of each servo in turn, Femurs first, 2 ms a
+    servo, which needs ``ctrl_dt`` of at least 48 ms (the thesis ran 50 ms)."""
     action_mode: Literal["joint", "foottip", "residual", "joint_absolute"] = "joint"
     """``joint``: goals = home pose + scale * action, action in [-1, 1];
     ``foottip``: foot targets = home feet + scale * action through the IKT;
@@ -201,16 +216,30 @@ class LocomotionConfig:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.terrain not in hantr_model.TERRAINS:
             raise ValueError(f"terrain must be one of {hantr_model.TERRAINS}, got {self.terrain!r}")
-        lat = self.randomization.read_latency
+        lat = self.randomization.read_delay
         if not 0.0 <= lat[0] <= lat[1] < self.ctrl_dt:
             raise ValueError(
-                f"randomization.read_latency {lat} must satisfy 0 <= low <= high < ctrl_dt"
+                f"randomization.read_delay {lat} must satisfy 0 <= low <= high < ctrl_dt"
             )
+        volts = self.randomization.supply_voltage
+        if not 0.0 < volts[0] <= volts[1]:
+            raise ValueError(
+                f"randomization.supply_voltage {volts} must satisfy 0 < low <= high [V]"
+            )
+        try:
+            bus.sim_timing(self.schedule, self.sim_dt)
+        except ValueError as exc:
+            raise ValueError(f"bus_schedule={self.bus_schedule!r}: {exc}") from None
 
     @property
     def n_substeps(self) -> int:
         """Physics steps per control step."""
         return int(round(self.ctrl_dt / self.sim_dt))
+
+    @property
+    def schedule(self) -> bus.BusSchedule:
+        """The bus schedule ``bus_schedule`` at ``ctrl_dt``."""
+        return bus.named(self.bus_schedule, self.ctrl_dt)
 
 
 def default_config() -> LocomotionConfig:
@@ -285,6 +314,8 @@ class Locomotion:
         self.goal_lo = np.tile(lo, spec.NUM_LEGS)
         self.goal_hi = np.tile(hi, spec.NUM_LEGS)
         self.home_ticks = spec.rad_to_ticks(self.home_qpos[idx.qpos_adr]).astype(np.float64)
+        self.schedule = cfg.schedule
+        self.sim_timing = bus.sim_timing(self.schedule, cfg.sim_dt)
         self._foot_friction = float(m.geom_friction[idx.foot_geom_id[0], 0])
         # The gait under a residual policy, at the task's period (validated on the host here).
         self.gait_params = dataclasses.replace(cfg.gait, control_period=cfg.ctrl_dt)
@@ -380,7 +411,7 @@ class Locomotion:
             ObsSegment("contact", spec.NUM_LEGS, 1.0, "true foot contacts (0 or 1)"),
             ObsSegment("feet", 3 * spec.NUM_LEGS, 1.0, "foot positions [m], torso frame"),
             ObsSegment(
-                "randomization", 4, 1.0, "friction, mass scale, payload [kg], latency [10 ms]"
+                "randomization", 4, 1.0, "friction, mass scale, payload [kg], read delay [10 ms]"
             ),
         )
 
@@ -390,7 +421,7 @@ class Locomotion:
 
         Returns foottip ``friction`` [-], ``link_mass_scale`` [-], torso ``payload`` [kg],
         per-leg ``tibia_delta`` (6,) [m], per-joint ``servo_gain`` and ``servo_torque`` scales
-        (24,) [-] and the joint ``read_latency`` [s].
+        (24,) [-], the ``supply_voltage`` [V] and the ``read_delay`` of the position samples [s].
         """
         r = self.config.randomization
         if not r.enabled:
@@ -401,9 +432,10 @@ class Locomotion:
                 "tibia_delta": jnp.zeros(spec.NUM_LEGS),
                 "servo_gain": jnp.ones(spec.NUM_JOINTS),
                 "servo_torque": jnp.ones(spec.NUM_JOINTS),
-                "read_latency": jnp.asarray(0.5 * sum(r.read_latency)),
+                "supply_voltage": jnp.asarray(spec.PACK_NOMINAL_VOLTAGE),
+                "read_delay": jnp.asarray(0.0),
             }
-        ks = jax.random.split(rng, 7)
+        ks = jax.random.split(rng, 8)
 
         def u(k: jax.Array, lo_hi: tuple[float, float], shape: tuple[int, ...] = ()) -> jax.Array:
             return jax.random.uniform(k, shape, minval=lo_hi[0], maxval=lo_hi[1])
@@ -415,7 +447,8 @@ class Locomotion:
             "tibia_delta": u(ks[3], r.tibia_length_delta, (spec.NUM_LEGS,)),
             "servo_gain": u(ks[4], r.servo_gain_scale, (spec.NUM_JOINTS,)),
             "servo_torque": u(ks[5], r.servo_torque_scale, (spec.NUM_JOINTS,)),
-            "read_latency": u(ks[6], r.read_latency),
+            "supply_voltage": u(ks[6], r.supply_voltage),
+            "read_delay": u(ks[7], r.read_delay),
         }
 
     def model_fields(self, xp: Any = np) -> dict[str, Any]:
@@ -485,7 +518,8 @@ class Locomotion:
         )
         qvel = jnp.zeros(self.mj_model.nv)
         sample = self.sample_randomization(k_rand)
-        latency_steps = jnp.round(sample["read_latency"] / cfg.sim_dt).astype(jnp.int32)
+        read_position = jnp.asarray(self.sim_timing.read_position)
+        read_position = read_position + sample["read_delay"] / cfg.sim_dt
         ticks = jnp.round(q / spec.AX12_RAD_PER_TICK) + spec.AX12_CENTER_TICK
         info = {
             "rng": k_next,
@@ -497,9 +531,10 @@ class Locomotion:
             else jnp.zeros(self.action_size),
             "goal": q,
             "present_ticks": ticks,
-            "read_substep": jnp.clip(cfg.n_substeps - 1 - latency_steps, 0, cfg.n_substeps - 1),
+            "read_position": jnp.clip(read_position, 0.0, float(cfg.n_substeps)),
             "servo_gain": sample["servo_gain"],
             "servo_torque": sample["servo_torque"],
+            "supply_voltage": sample["supply_voltage"],
             "randomization": sample,
             "feet_prev": jnp.zeros((spec.NUM_LEGS, 3)),
             "torque_sq": jnp.zeros(()),
@@ -542,12 +577,33 @@ class Locomotion:
         return jnp.clip(goal, self.goal_lo, self.goal_hi)
 
     def servo(self, info: dict[str, Any], goal: Any, q: Any, qd: Any, xp: Any = jnp) -> Any:
-        """Joint torques of the 24 AX-12A servos [N m] (pure, over ``xp``)."""
+        """Joint torques of the 24 AX-12A servos [N m] (pure, over ``xp``).
+
+        ``info`` needs ``servo_gain``, ``servo_torque`` (24,) and ``supply_voltage`` (a scalar,
+        or (N, 1) for a batch).
+        """
         params = ServoParams(
-            compliance_slope=32.0 / info["servo_gain"],
+            compliance_slope=float(spec.AX12_FACTORY_COMPLIANCE_SLOPE) / info["servo_gain"],
             stall_torque=spec.AX12_STALL_TORQUE * info["servo_torque"],
+            voltage=info["supply_voltage"],
         )
         return servo_torque(goal, q, qd, params, xp=xp)
+
+    def substep_goal(self, info: dict[str, Any], goal: Any, k: Any, xp: Any = jnp) -> Any:
+        """The goal each servo follows in physics step ``k`` (pure, over ``xp``).
+
+        The new ``goal`` from the step the bus schedule writes it, ``info["goal"]`` (the
+        previous control step's) before.
+        """
+        write = xp.asarray(self.sim_timing.write_substep)
+        return bus.goals_in_substep(xp, write, k, goal, info["goal"])
+
+    def read_weights(self, info: dict[str, Any], xp: Any = jnp) -> Any:
+        """Weights of the physics states that give each joint's bus reading (pure, over ``xp``).
+
+        (n_substeps + 1, ..., 24); see :func:`deploy.schedule.read_weights`.
+        """
+        return bus.read_weights(xp, info["read_position"], self.n_substeps)
 
     def read_joints(self, info: dict[str, Any], q: jax.Array, rng: jax.Array) -> jax.Array:
         """A bus reading of the joint angles: AX-12A ticks with noise, quantised (24,)."""
@@ -641,7 +697,7 @@ class Locomotion:
                         rnd["friction"],
                         rnd["link_mass_scale"],
                         rnd["payload"],
-                        rnd["read_latency"] * 100.0,
+                        rnd["read_delay"] * 100.0,
                     ]
                 ),
             ]

@@ -67,7 +67,7 @@ class MjxLocomotion(Env):
         return self.task.config.ctrl_dt
 
     def reset(self, rng: jax.Array) -> State:
-        """A new episode (pure): randomised command, pose noise, servo and latency draw."""
+        """A new episode (pure): randomised command, pose noise, servo and read-delay draw."""
         info, qpos, qvel = self.task.reset(rng)
         data = mjx.make_data(self.sys)
         data = data.replace(qpos=qpos, qvel=qvel)
@@ -97,16 +97,19 @@ class MjxLocomotion(Env):
         goal = task.control(info, action)
         n = task.n_substeps
 
+        weights = task.read_weights(info)  # (n + 1, 24): the bus reading between steps
+
         def substep(carry, k):
             data, read_q, tsq = carry
             q = data.qpos[self._qadr]
-            tau = task.servo(info, goal, q, data.qvel[self._dadr])
+            tau = task.servo(info, task.substep_goal(info, goal, k), q, data.qvel[self._dadr])
             data = data.replace(ctrl=data.ctrl.at[self._act].set(tau))
             data = mjx.step(self.sys, data)
-            read_q = jnp.where(k == info["read_substep"], data.qpos[self._qadr], read_q)
+            read_q = read_q + weights[k + 1] * data.qpos[self._qadr]
             return (data, read_q, tsq + jnp.sum(tau * tau)), None
 
-        init = (state.pipeline_state, state.pipeline_state.qpos[self._qadr], jnp.zeros(()))
+        start = state.pipeline_state
+        init = (start, weights[0] * start.qpos[self._qadr], jnp.zeros(()))
         (data, read_q, tsq), _ = jax.lax.scan(substep, init, jnp.arange(n))
         phys = self._phys(data, read_q, tsq / n)
         obs, reward, done, metrics, info = task.observe(info, action, goal, phys)
@@ -121,7 +124,7 @@ class MjxLocomotion(Env):
         Randomises foottip friction, link masses and inertias, torso payload and Tibia
         lengths, as drawn by :meth:`envs.locomotion.Locomotion.sample_randomization`; each
         environment slot keeps its model for the whole run (Brax's convention, also the CPU
-        backend's), while the servo and latency draws are made anew at every episode's reset.
+        backend's), while the servo and read-delay draws are made anew at every episode's reset.
         """
         task = self.task
         nominal = {k: getattr(model, k) for k in task.model_fields()}

@@ -19,7 +19,10 @@ The model, per joint (all quantities at the output shaft, SI units):
    with ``m`` and ``s`` the margin and slope converted from ticks to radians. This is the usual
    reading of the datasheet's compliance diagram (torque ramps over the slope region towards the
    goal); the firmware's exact curve is not published. ``punch`` is the minimum duty the servo
-   applies as soon as the error leaves the margin (register 48 as a fraction of 1023).
+   applies as soon as the error leaves the margin (register 48 as a fraction of 1023, factory
+   32). The firmware steps to it; here it is reached over ``punch_ramp`` ticks past the margin
+   (default half a tick, below the encoder's resolution, so the servo's own reading cannot tell
+   the difference), which keeps the law continuous for the integrator and for gradients.
 3. DC motor with back-EMF, scaled to the output shaft: at supply voltage ``V``::
 
        tau = stall_torque * (V / nominal_voltage) * duty - (stall_torque / no_load_speed) * qd
@@ -27,6 +30,8 @@ The model, per joint (all quantities at the output shaft, SI units):
 
    At full duty the torque falls linearly with speed from the stall torque at ``qd = 0`` to zero
    at the no-load speed (``spec.AX12_NO_LOAD_SPEED`` at 12 V), the datasheet's speed-torque line.
+   HAntR's servos run from its 3-cell pack, 11.1 V nominal (``spec.PACK_NOMINAL_VOLTAGE``), so
+   the default ``voltage`` is 11.1 V and the datasheet's 12 V is ``nominal_voltage``.
    The speed term is the motor's electrical damping ``k_t k_e / R`` seen through the gearbox; it
    does not depend on ``V``, so the no-load speed scales with the voltage as a DC motor's does.
    The final clip is the motor's stall current: back-driving the servo against its duty cannot
@@ -65,23 +70,24 @@ class ServoParams:
             the AX-12A's factory CW/CCW Compliance Margin is 1.
         compliance_slope: error beyond the margin at which the duty saturates [ticks]; the
             factory CW/CCW Compliance Slope is 32. Sets the stiffness, see :attr:`kp`.
-        punch: minimum duty once the error leaves the margin, a fraction 0..1 of full duty.
-            The factory Punch register is 32 of 1023 (about 0.03); the default 0 keeps the law
-            continuous, which the integrator and policy gradients prefer; set it to model the
-            real servo's small jump in torque at the margin.
+        punch: minimum duty once the error leaves the margin, a fraction 0..1 of full duty:
+            the factory Punch register, 32 of 1023 (about 0.03).
+        punch_ramp: error past the margin over which the duty rises to ``punch`` [ticks]; > 0
+            keeps the law continuous (see the module docstring).
         torque_limit: Torque Limit register as a fraction 0..1 of full duty (1023 = 1.0).
-        voltage: supply voltage [V]. The datasheet rates the servo at 12 V; HAntR's 3S Li-Ion
-            pack gives about 11.1 V nominal, 12.6 V charged.
+        voltage: supply voltage [V]: HAntR's pack, 11.1 V nominal, 12.6 V charged
+            (``spec.PACK_VOLTAGE_RANGE`` over a run). The datasheet rates the servo at 12 V.
         nominal_voltage: voltage at which ``stall_torque`` and ``no_load_speed`` hold [V].
         stall_torque: stall torque at ``nominal_voltage`` [N m].
         no_load_speed: no-load speed at ``nominal_voltage`` [rad/s].
     """
 
-    compliance_margin: ArrayLike = 1.0
-    compliance_slope: ArrayLike = 32.0
-    punch: ArrayLike = 0.0
+    compliance_margin: ArrayLike = float(spec.AX12_FACTORY_COMPLIANCE_MARGIN)
+    compliance_slope: ArrayLike = float(spec.AX12_FACTORY_COMPLIANCE_SLOPE)
+    punch: ArrayLike = spec.AX12_FACTORY_PUNCH / (spec.AX12_TICKS - 1)
+    punch_ramp: ArrayLike = 0.5
     torque_limit: ArrayLike = 1.0
-    voltage: ArrayLike = spec.AX12_VOLTAGE_MAX
+    voltage: ArrayLike = spec.PACK_NOMINAL_VOLTAGE
     nominal_voltage: ArrayLike = spec.AX12_VOLTAGE_MAX
     stall_torque: ArrayLike = spec.AX12_STALL_TORQUE
     no_load_speed: ArrayLike = spec.AX12_NO_LOAD_SPEED
@@ -92,6 +98,7 @@ class ServoParams:
             "compliance_margin": lambda v: v >= 0.0,
             "compliance_slope": lambda v: v > 0.0,
             "punch": lambda v: 0.0 <= v <= 1.0,
+            "punch_ramp": lambda v: v > 0.0,
             "torque_limit": lambda v: 0.0 <= v <= 1.0,
             "voltage": lambda v: v > 0.0,
             "nominal_voltage": lambda v: v > 0.0,
@@ -121,7 +128,7 @@ class ServoParams:
 
 
 DEFAULT_SERVO = ServoParams()
-"""The AX-12A at its factory compliance settings and 12 V."""
+"""The AX-12A at its factory compliance and punch settings, on HAntR's 11.1 V pack."""
 
 
 def servo_torque(
@@ -152,8 +159,10 @@ def servo_torque(
     error = goal - q
     beyond = xp.maximum(xp.abs(error) - margin, 0.0)
     direction = xp.sign(error)
-    # Punch applies only where the error has left the margin; there ``direction`` is +-1.
-    punch = xp.where(beyond > 0.0, params.punch, 0.0)
+    # Punch applies only where the error has left the margin (there ``direction`` is +-1),
+    # reached over ``punch_ramp`` so that the law stays continuous.
+    ramp = params.punch_ramp * spec.AX12_RAD_PER_TICK
+    punch = params.punch * xp.minimum(beyond / ramp, 1.0)
     duty = xp.clip(direction * (beyond / slope + punch), -params.torque_limit, params.torque_limit)
 
     stall = params.stall_torque * params.voltage_scale

@@ -5,7 +5,7 @@
 (``info['steps']``, ``info['truncation']``, ``info['episode_metrics']``, ``info['episode_done']``)
 but fixes how a finished episode restarts. Brax's ``AutoResetWrapper`` restores one state cached
 at the very first reset and keeps the old task ``info``: every later episode of an environment
-slot would then start from the same pose with the same command, servo and latency draw, and with
+slot would then start from the same pose with the same command, servo and read-delay draw, and with
 the task's step counter (command resampling, the first-step slip guard) still running. Here a
 finished environment restarts from a fresh :meth:`envs.mjx_env.MjxLocomotion.reset` whose key is
 split off the environment's own RNG, so runs are reproducible from the training seed.

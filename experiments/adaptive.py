@@ -6,8 +6,11 @@ Thesis 4.2.2 (Fig. 16): HAntR walked with the fixed-threshold foot-strike detect
 variance of the torso height (``spec.THESIS_ADAPTIVE_HEIGHT_VARIANCE_RATIO``), but the outcome
 "strongly depended on the initial pose" (7 adaptive and 6 non-adaptive walks).
 
-Simulation: :func:`envs.gait_policy.rollout` of :mod:`hantr_rl.gait` on the CPU backend, one
-batch per terrain and mode with the same seed, so that seed ``i`` of both modes is the same
+Simulation: :func:`envs.gait_policy.rollout` of :mod:`hantr_rl.gait` on the CPU backend, under
+the thesis's loop by default (``--loop thesis``: its bus schedule, each servo written then read,
+Femurs first, 50 ms; :mod:`deploy.schedule`), with each of the gait's freeze rules
+(:data:`hantr_rl.gait.FREEZE_RULES`, ``--freeze``) for the adaptive runs; one batch per terrain
+and mode with the same seed, so that seed ``i`` of both modes is the same
 randomised robot (friction, masses, payload, Tibia lengths, servo gains, read latency), starting
 from the same perturbed pose and walking in the same direction (spread over one leg spacing).
 Per seed: the variance of the torso's world height over the walk after a start-up time. Seeds
@@ -15,7 +18,7 @@ that fell are left out of the variances and counted. Reported: the mean variance
 with its 95% interval, the ratio of the means, the paired per-seed ratios, and the strike
 detector's precision, recall and midair stops (:func:`hantr_rl.metrics.strike_stats`).
 
-Run ``python -m experiments.adaptive --out DIR --seeds N`` (N >= 16 for the default report).
+Run ``python -m experiments.adaptive --out DIR --seeds N`` (N >= 32 for the default report).
 """
 
 from __future__ import annotations
@@ -34,16 +37,19 @@ from envs.locomotion import default_config
 from experiments import _report
 from experiments.max_speed import directions, gait_env
 from hantr_rl import metrics, spec
-from hantr_rl.gait import GaitParams
+from hantr_rl.gait import FREEZE_RULES, GaitParams
 
 __all__ = ["ModeRun", "main", "run", "walk"]
 
 NAME = "adaptive"
 TERRAINS = ("flat", "rough")
 MODES = ("adaptive", "non_adaptive")
-DEFAULT_FOOTTIP_SPEED = 0.5
+DEFAULT_FOOTTIP_SPEED = 0.3
 """Swing foottip speed [m/s]: a Table 6 row at which the calibration separates free swing from
-contact at the environment's 20 ms loop (see :mod:`experiments.calibration`)."""
+contact at the thesis's loop (:mod:`experiments.calibration`); the thesis does not give Fig. 16's
+speed, only that it was "this faster type of gait"."""
+LOOPS = {"thesis": spec.CONTROL_PERIOD, "runtime": default_config().ctrl_dt}
+"""Bus schedules (:mod:`deploy.schedule`) and their control periods [s]."""
 DEFAULT_DESCENT_DEPTH = GaitParams().descent_depth
 """How far below the support plane segment C reaches [m] (the gait's default)."""
 
@@ -83,13 +89,19 @@ def walk(
     foottip_speed: float = DEFAULT_FOOTTIP_SPEED,
     nthread: int = 0,
     descent_depth: float = DEFAULT_DESCENT_DEPTH,
+    loop: str = "thesis",
+    freeze: str = GaitParams().freeze,
 ) -> ModeRun:
-    """Walk ``seeds`` randomised robots with one gait mode on one terrain."""
-    env = gait_env(seeds, seed=0, nthread=nthread, terrain=terrain)
+    """Walk ``seeds`` randomised robots with one gait mode on one terrain.
+
+    ``mode`` is ``adaptive`` or ``non_adaptive``; ``freeze`` the adaptive gait's freeze rule.
+    """
+    env = gait_env(seeds, seed=0, nthread=nthread, terrain=terrain, bus_schedule=loop,
+                   ctrl_dt=LOOPS[loop])  # fmt: skip
     ctrl_dt = env.task.config.ctrl_dt
     params = [
         GaitParams(foottip_speed=foottip_speed, direction=float(a), mode=mode,
-                   control_period=ctrl_dt, descent_depth=descent_depth)
+                   control_period=ctrl_dt, descent_depth=descent_depth, freeze=freeze)
         for a in directions(seeds)
     ]  # fmt: skip
     r = gait_policy.rollout(env, params, steps)
@@ -100,25 +112,30 @@ def walk(
     if mode == "adaptive":
         strikes = metrics.strike_stats(r.strike, r.contact, r.swinging, r.dt)
     lifts = metrics.body_lifts(z) / (z.shape[0] * r.dt)
-    return ModeRun(terrain, mode, r.dt, r.height, variance, fell, strikes, lifts)
+    label = f"adaptive, freeze {freeze}" if mode == "adaptive" else mode
+    return ModeRun(terrain, label, r.dt, r.height, variance, fell, strikes, lifts)
+
+
+NON_ADAPTIVE = "non_adaptive"
 
 
 def _summary(runs: dict[tuple[str, str], ModeRun]) -> tuple[str, dict[str, float]]:
     rows, ratios = [], {}
     th = spec.THESIS_ADAPTIVE_HEIGHT_VARIANCE_RATIO
-    for terrain in TERRAINS:
-        a, n = runs.get((terrain, "adaptive")), runs.get((terrain, "non_adaptive"))
-        if a is None or n is None:
+    for (terrain, mode), a in runs.items():
+        n = runs.get((terrain, NON_ADAPTIVE))
+        if mode == NON_ADAPTIVE or n is None:
             continue
         va, vn = metrics.summarize(a.variance * 1e6), metrics.summarize(n.variance * 1e6)
         ratio = va.mean / vn.mean if vn.mean > 0 else math.nan
         paired = a.variance / n.variance
         paired = paired[np.isfinite(paired)]
         lower = float(np.mean(paired < 1.0)) if paired.size else math.nan
-        ratios[terrain] = ratio
+        ratios[(terrain, mode)] = ratio
         s = a.strikes
+        mean_height = float(np.nanmean(np.where(a.fell, np.nan, a.height.mean(axis=0)))) * 1e3
         rows.append([
-            terrain, va.n, str(va), str(vn), ratio,
+            terrain, mode, va.n, str(va), str(vn), ratio, mean_height,
             float(np.median(paired)) if paired.size else math.nan,
             f"{lower:.0%}" if paired.size else "n/a", th,
             f"{int(a.fell.sum())}/{int(n.fell.sum())}",
@@ -128,8 +145,9 @@ def _summary(runs: dict[tuple[str, str], ModeRun]) -> tuple[str, dict[str, float
             float(np.nanmean(s.midair_stops)) if s else math.nan,
         ])  # fmt: skip
     table = _report.markdown_table(
-        ["terrain", "seeds", "adaptive var [mm^2] (95% CI)", "non-adaptive var [mm^2] (95% CI)",
-         "sim ratio of means", "median paired ratio", "seeds adaptive lower",
+        ["terrain", "adaptive gait", "seeds", "adaptive var [mm^2] (95% CI)",
+         "non-adaptive var [mm^2] (95% CI)", "sim ratio of means",
+         "adaptive mean height [mm]", "median paired ratio", "seeds adaptive lower",
          "thesis ratio (Fig. 16 case)", "falls a/n", "body lifts a/n [1/s]",
          "strike precision", "strike recall",
          "midair stops [1/s]"],
@@ -139,13 +157,16 @@ def _summary(runs: dict[tuple[str, str], ModeRun]) -> tuple[str, dict[str, float
 
 
 def _plot(runs: dict[tuple[str, str], ModeRun], warmup: int, path: Path) -> Path:
-    terrains = [t for t in TERRAINS if (t, "adaptive") in runs]
+    terrains = [t for t in TERRAINS if (t, NON_ADAPTIVE) in runs]
     fig, axes = _report.new_figure(1, len(terrains), figsize=(6.0 * len(terrains), 3.6),
                                    squeeze=False)  # fmt: skip
+    colours = ("tab:blue", "tab:green", "tab:purple", "tab:orange")
     for ax, terrain in zip(axes[0], terrains, strict=True):
-        for mode, colour in (("adaptive", "tab:blue"), ("non_adaptive", "tab:red")):
+        modes = [m for (t, m) in runs if t == terrain and m != NON_ADAPTIVE] + [NON_ADAPTIVE]
+        for k, mode in enumerate(modes):
             r = runs[(terrain, mode)]
             t = np.arange(r.height.shape[0]) * r.dt
+            colour = "tab:red" if mode == NON_ADAPTIVE else colours[k % len(colours)]
             ax.plot(
                 t,
                 r.height[:, 0] * 1e3,
@@ -153,55 +174,63 @@ def _plot(runs: dict[tuple[str, str], ModeRun], warmup: int, path: Path) -> Path
                 lw=1.0,
                 label=f"{mode.replace('_', '-')}, var {r.variance[0] * 1e6:.2f} mm^2",
             )
-        ax.axvline(warmup * runs[(terrain, "adaptive")].dt, color="grey", lw=0.6, ls=":")
+        ax.axvline(warmup * runs[(terrain, NON_ADAPTIVE)].dt, color="grey", lw=0.6, ls=":")
         ax.set_title(f"{terrain}: seed 0 (Fig. 16 style)")
         ax.set_xlabel("time [s] (dotted: variance measured after)")
         ax.set_ylabel("torso height [mm]")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7)
     return _report.save_figure(fig, path)
 
 
 def run(
     out: Path,
-    seeds: int = 16,
+    seeds: int = 32,
     seconds: float = 6.0,
     warmup_s: float = 1.0,
     terrains: Sequence[str] = TERRAINS,
     foottip_speed: float = DEFAULT_FOOTTIP_SPEED,
     nthread: int = 0,
     descent_depth: float = DEFAULT_DESCENT_DEPTH,
+    loop: str = "thesis",
+    freezes: Sequence[str] = FREEZE_RULES,
 ) -> tuple[dict[tuple[str, str], ModeRun], str]:
-    """Walk both modes on every terrain; write ``report.md`` and ``torso_height.png``."""
-    dt = default_config().ctrl_dt
+    """Walk the adaptive gait (a run per freeze rule) and the non-adaptive one on every terrain.
+
+    Writes ``report.md`` and ``torso_height.png`` into ``out``.
+    """
+    if loop not in LOOPS:
+        raise ValueError(f"loop must be one of {tuple(LOOPS)}, got {loop!r}")
+    unknown = [f for f in freezes if f not in FREEZE_RULES]
+    if unknown or not freezes:
+        raise ValueError(f"freezes must be among {FREEZE_RULES}, got {list(freezes)}")
+    dt = LOOPS[loop]
     steps, warmup = int(round(seconds / dt)), int(round(warmup_s / dt))
     if not 0 < warmup < steps - 1:
         raise ValueError(f"need 0 < warmup_s < seconds, got {warmup_s} and {seconds}")
     t0 = time.perf_counter()
-    runs = {
-        (terrain, mode): walk(
-            terrain, mode, seeds, steps, warmup, foottip_speed, nthread, descent_depth
-        )
-        for terrain in terrains
-        for mode in MODES
-    }
+    runs: dict[tuple[str, str], ModeRun] = {}
+    for terrain in terrains:
+        args = (terrain, seeds, steps, warmup, foottip_speed, nthread, descent_depth, loop)
+        for freeze in freezes:
+            r = walk(args[0], "adaptive", *args[1:], freeze=freeze)
+            runs[(terrain, r.mode)] = r
+        runs[(terrain, NON_ADAPTIVE)] = walk(args[0], NON_ADAPTIVE, *args[1:])
     wall = time.perf_counter() - t0
     table, ratios = _summary(runs)
     _plot(runs, warmup, out / "torso_height.png")
     th = spec.THESIS_ADAPTIVE_HEIGHT_VARIANCE_RATIO
     diffs = [
-        f"- {terrain}: adaptive / non-adaptive height variance {ratio:.2f} vs the thesis's "
-        f"{th:.2f} in its shown case."
-        for terrain, ratio in ratios.items()
+        f"- {terrain}, {mode}: adaptive / non-adaptive height variance {ratio:.2f} vs the "
+        f"thesis's {th:.2f} in its shown case."
+        for (terrain, mode), ratio in ratios.items()
     ]
-    for terrain in ratios:
-        a, n = runs[(terrain, "adaptive")], runs[(terrain, "non_adaptive")]
+    for terrain, mode in ratios:
+        a, n = runs[(terrain, mode)], runs[(terrain, NON_ADAPTIVE)]
         recall = float(np.nanmean(a.strikes.recall)) if a.strikes else math.nan
         diffs.append(
-            f"- {terrain}: body lifts {np.mean(a.lifts):.2f}/s adaptive vs "
-            f"{np.mean(n.lifts):.2f}/s non-adaptive, strike recall {recall:.2f}: a strike "
-            "detected late (or missed) lets the descending leg push the torso up until segment "
-            "C ends, the failure thesis 4.2 names for a threshold that is too high."
+            f"- {terrain}, {mode}: body lifts {np.mean(a.lifts):.2f}/s adaptive vs "
+            f"{np.mean(n.lifts):.2f}/s non-adaptive, strike recall {recall:.2f}."
         )
     lines = [
         "# Adaptive vs non-adaptive tripod gait (thesis 4.2.2, Fig. 16)",
@@ -209,7 +238,8 @@ def run(
         f"{seeds} seeds per terrain and mode (randomised robots, paired across modes), swing "
         f"foottip speed {foottip_speed:g} m/s (Table 6 threshold), segment C down to "
         f"{descent_depth * 1e3:.0f} mm below the support plane, {seconds:g} s walks, height "
-        f"variance after {warmup_s:g} s; control period {dt * 1e3:.0f} ms.",
+        f"variance after {warmup_s:g} s; the {loop} bus schedule, control period "
+        f"{dt * 1e3:.0f} ms.",
         "",
         table,
         "",
@@ -234,19 +264,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line: ``python -m experiments.adaptive [--out DIR] [--seeds N] ...``."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None, help=f"output folder (default out/experiments/{NAME})")
-    ap.add_argument("--seeds", type=int, default=16, help="robots per terrain and mode")
+    ap.add_argument("--seeds", type=int, default=32, help="robots per terrain and mode")
     ap.add_argument("--seconds", type=float, default=6.0, help="walk per run [s]")
     ap.add_argument("--warmup", type=float, default=1.0, help="start-up not measured [s]")
     ap.add_argument("--terrains", nargs="+", default=list(TERRAINS), choices=TERRAINS)
     ap.add_argument("--foottip-speed", type=float, default=DEFAULT_FOOTTIP_SPEED, help="[m/s]")
     ap.add_argument("--descent-depth", type=float, default=DEFAULT_DESCENT_DEPTH, help="[m]")
     ap.add_argument("--nthread", type=int, default=0, help="MuJoCo threads (0: all CPUs)")
+    ap.add_argument("--loop", default="thesis", choices=tuple(LOOPS), help="bus schedule")
+    ap.add_argument(
+        "--freeze", nargs="+", default=list(FREEZE_RULES), choices=FREEZE_RULES,
+        help="freeze rules of the adaptive gait to compare",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     if args.seeds < 2:
         ap.error("--seeds must be >= 2")
     out = _report.out_dir(NAME, args.out)
     _, text = run(out, args.seeds, args.seconds, args.warmup, tuple(args.terrains),
-                  args.foottip_speed, args.nthread, args.descent_depth)  # fmt: skip
+                  args.foottip_speed, args.nthread, args.descent_depth, args.loop,
+                  tuple(args.freeze))  # fmt: skip
     print(text)
     print(f"wrote {out / 'report.md'}")
     return 0

@@ -22,14 +22,19 @@ Set-up (all SI units; R0 is the torso frame):
 - Before every physics step the AX-12A torque law (:func:`envs.servo.servo_torque`, with the
   nominal :class:`envs.servo.ServoParams` as :meth:`envs.locomotion.Locomotion.servo` builds
   them) sets the joint torques.
-- As the environment does (:meth:`envs.locomotion.Locomotion.observe`), the joints are read
-  ``read_latency`` before the end of each control period and quantised to ticks; the leg's
+- Goals are written and joints read when a bus schedule (:mod:`deploy.schedule`, the one the
+  environment and the runtime use) says: each servo follows its new goal from its write
+  instant, and its reading is its position at its read instant, quantised to ticks. The leg's
   error is the mean over its four joints of ``|goal_ticks - present_ticks|``, the "average
   regulating error over the leg" the strike detector (:mod:`hantr_rl.gait`) compares with the
   threshold; the Femur-Tibia mean, the two joints that carry the signal, is reported too
   (:data:`JOINT_SETS`).
-- The command runs the thesis's 50 ms loop (``spec.CONTROL_PERIOD``, under which Table 6 was
-  found) and the environment's 20 ms one.
+- Two loops (:data:`LOOPS`): the thesis's (WRITE then READ of each servo in turn, Femurs
+  first, 50 ms; Table 6 was found under it, 4.2.1) and the runtime's (BULK_READ, decide,
+  SYNC_WRITE, 20 ms).
+- Table 6 is looked up at the foottip's Cartesian speed along its path, the speed the swing
+  is commanded at: the thesis "plotted them in Figure 15 in several Cartesian foottip speeds"
+  and read each threshold off those plots (4.2.1).
 - The same run is made twice: once with the floor (contact) and once with the floor's collision
   switched off (free air). The free-air error is the swing's signal the threshold must not
   trigger on; the contact error after ``contact_delay`` is what it must trigger on.
@@ -51,8 +56,9 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from deploy import schedule as bus
 from envs import hantr_model as hm
-from envs.locomotion import LocomotionConfig, RandomizationConfig
+from envs.locomotion import LocomotionConfig
 from envs.servo import ServoParams, servo_torque
 from experiments import _report
 from hantr_rl import kinematics_np, spec
@@ -74,12 +80,17 @@ NAME = "calibration"
 TRAJECTORIES: dict[str, tuple[float, float]] = {
     "down": (0.0, -1.0),
     "slope45": (math.sqrt(0.5), -math.sqrt(0.5)),
+    "slope45_in": (-math.sqrt(0.5), -math.sqrt(0.5)),
 }
 """Direction of travel of the foottip target in the leg's radial-vertical plane, (radial, z):
-straight down, and a 45 deg descent moving outward (thesis 4.2.1: "straight down, sloped")."""
+straight down, and 45 deg descents moving outward and inward (thesis 4.2.1: "straight down,
+sloped down and up")."""
 
-_DEFAULT_LATENCY = float(np.mean(RandomizationConfig().read_latency))
-"""Mid-point of the environment's randomised read latency [s]."""
+LOOPS: dict[str, float] = {
+    "thesis": spec.CONTROL_PERIOD,
+    "runtime": LocomotionConfig().ctrl_dt,
+}
+"""Bus schedules (:func:`deploy.schedule.named`) and their control periods [s]."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +100,9 @@ class CalibrationConfig:
     Attributes:
         speeds: foottip speeds [m/s]; default the speeds of Table 6.
         trajectories: names from :data:`TRAJECTORIES`.
+        angles: the leg's swing directions, rotations of the contact point and the path about
+            the vertical through J0 (the Trochanter's swing) [rad]; thesis 4.2.1: "a single leg
+            swinging down in various angles (0, 45, -45 deg)".
         leg: the swinging leg, 0..5.
         contact_point: where the foottip E meets the floor, in the leg's azimuth frame
             (radial, z) [m]; inside the IKT's workspace for every trajectory.
@@ -96,11 +110,12 @@ class CalibrationConfig:
         overshoot: distance along the path beyond the contact point (below the floor) at which
             the target stops [m].
         hold: time the target holds at its end before the run stops [s].
-        ctrl_dt: control period: one goal write and one reading per period [s]. Default the
-            thesis's 50 ms loop (``spec.CONTROL_PERIOD``), under which Table 6 was found.
+        bus_schedule: when each servo's goal is written and its position read, a name of
+            :data:`LOOPS`; default the thesis's, under which Table 6 was found.
+        ctrl_dt: control period: one goal write and one reading per period [s]; default the
+            thesis's 50 ms loop (``spec.CONTROL_PERIOD``).
         sim_dt: physics step [s].
-        read_latency: age of the joint reading at the end of each period [s], as the
-            environment models it; default the mid-point of its randomisation range.
+        read_delay: extra delay of every position sample behind the schedule [s].
         noise_ticks: standard deviation of the reading noise [ticks] (the environment's is 1).
         contact_delay: time after the first true contact at which the contact error is taken
             [s] (the thesis's loop reacts within one period).
@@ -111,14 +126,16 @@ class CalibrationConfig:
 
     speeds: tuple[float, ...] = tuple(float(v) for v in spec.STRIKE_THRESHOLD_SPEEDS)
     trajectories: tuple[str, ...] = tuple(TRAJECTORIES)
+    angles: tuple[float, ...] = (0.0, math.radians(45.0), math.radians(-45.0))
     leg: int = 0
     contact_point: tuple[float, float] = (0.21, -0.145)
     lift: float = 0.02
     overshoot: float = 0.04
     hold: float = 0.15
+    bus_schedule: str = "thesis"
     ctrl_dt: float = spec.CONTROL_PERIOD
     sim_dt: float = 0.002
-    read_latency: float = _DEFAULT_LATENCY
+    read_delay: float = 0.0
     noise_ticks: float = 0.0
     contact_delay: float = 0.05
     seed: int = 0
@@ -137,27 +154,33 @@ class CalibrationConfig:
         for name in ("lift", "overshoot", "ctrl_dt", "sim_dt"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("hold", "noise_ticks", "contact_delay", "read_latency"):
+        for name in ("hold", "noise_ticks", "contact_delay", "read_delay"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         ratio = self.ctrl_dt / self.sim_dt
         if abs(ratio - round(ratio)) > 1e-6:
             raise ValueError(f"ctrl_dt {self.ctrl_dt} must be a multiple of sim_dt {self.sim_dt}")
-        if self.read_latency >= self.ctrl_dt:
-            raise ValueError(
-                f"read_latency {self.read_latency} must be below ctrl_dt {self.ctrl_dt}"
-            )
+        if self.read_delay >= self.ctrl_dt:
+            raise ValueError(f"read_delay {self.read_delay} must be below ctrl_dt {self.ctrl_dt}")
+        try:
+            bus.sim_timing(self.schedule, self.sim_dt)
+        except ValueError as exc:
+            raise ValueError(f"bus_schedule={self.bus_schedule!r}: {exc}") from None
+        if not self.angles or any(not abs(a) < 0.5 * math.pi for a in self.angles):
+            raise ValueError(f"angles must be within +-90 deg [rad], got {self.angles!r}")
         for traj in self.trajectories:
-            s = np.linspace(-self.lift, self.overshoot, 61)
-            _, status = kinematics_np.leg_ikt(
-                _path_points(self, traj, s), np.array([0.0, 0.0, -1.0]), self.leg
-            )
-            if np.any(status != kinematics_np.IKStatus.OK):
-                raise ValueError(
-                    f"trajectory {traj!r} through contact_point {self.contact_point} leaves the "
-                    f"IKT workspace (statuses {sorted(set(status.tolist()))}): move the contact "
-                    "point or shorten lift/overshoot"
+            for angle in self.angles:
+                s = np.linspace(-self.lift, self.overshoot, 61)
+                _, status = kinematics_np.leg_ikt(
+                    _path_points(self, traj, s, angle), np.array([0.0, 0.0, -1.0]), self.leg
                 )
+                if np.any(status != kinematics_np.IKStatus.OK):
+                    raise ValueError(
+                        f"trajectory {traj!r} at {math.degrees(angle):.0f} deg through"
+                        f" contact_point {self.contact_point} leaves the IKT workspace (statuses"
+                        f" {sorted(set(status.tolist()))}): move the contact point or shorten"
+                        " lift/overshoot"
+                    )
 
     @property
     def n_substeps(self) -> int:
@@ -165,18 +188,30 @@ class CalibrationConfig:
         return int(round(self.ctrl_dt / self.sim_dt))
 
     @property
-    def read_substep(self) -> int:
-        """Index of the substep after which the joints are read (as the environment)."""
-        latency_steps = int(round(self.read_latency / self.sim_dt))
-        return min(max(self.n_substeps - 1 - latency_steps, 0), self.n_substeps - 1)
+    def schedule(self) -> bus.BusSchedule:
+        """The bus schedule at ``ctrl_dt``, with ``read_delay`` added to its reads."""
+        return bus.named(self.bus_schedule, self.ctrl_dt).delayed(self.read_delay)
+
+    @property
+    def loop(self) -> str:
+        """A label of the loop: schedule and period."""
+        return f"{self.bus_schedule} {self.ctrl_dt * 1e3:.0f} ms"
 
 
-def _path_points(cfg: CalibrationConfig, trajectory: str, s: np.ndarray) -> np.ndarray:
-    """Foottip targets in R0 at path coordinates ``s`` (..,) [m] (0 at the contact point)."""
+def _path_points(
+    cfg: CalibrationConfig, trajectory: str, s: np.ndarray, angle: float = 0.0
+) -> np.ndarray:
+    """Foottip targets in R0 at path coordinates ``s`` (..,) [m] (0 at the contact point).
+
+    ``angle`` [rad] turns the contact point and the path about the vertical through J0.
+    """
     radial, vertical = TRAJECTORIES[trajectory]
     az = float(spec.LEG_AZIMUTH[cfg.leg])
-    u = np.array([math.cos(az), math.sin(az), 0.0])
-    contact = cfg.contact_point[0] * u + np.array([0.0, 0.0, cfg.contact_point[1]])
+    out = np.array([math.cos(az), math.sin(az), 0.0])
+    u = np.array([math.cos(az + angle), math.sin(az + angle), 0.0])  # the swing's direction
+    j0 = spec.MOUNT_RADIUS * out
+    contact = j0 + (cfg.contact_point[0] - spec.MOUNT_RADIUS) * u
+    contact = contact + np.array([0.0, 0.0, cfg.contact_point[1]])
     direction = radial * u + np.array([0.0, 0.0, vertical])
     return contact + np.asarray(s, dtype=float)[..., None] * direction
 
@@ -264,8 +299,12 @@ def simulate_swing(
     trajectory: str,
     floor: bool,
     world: _FixedTorso | None = None,
+    angle: float = 0.0,
 ) -> SwingTrace:
-    """Drive the test leg along ``trajectory`` at ``speed`` [m/s], with or without the floor."""
+    """Drive the test leg along ``trajectory`` at ``speed`` [m/s], with or without the floor.
+
+    ``angle`` [rad] is the swing's direction about the vertical through J0 (0: radial).
+    """
     world = world if world is not None else fixed_torso_model(cfg)
     m = world.model
     contype = m.geom_contype[world.floor_geom], m.geom_conaffinity[world.floor_geom]
@@ -273,12 +312,14 @@ def simulate_swing(
         m.geom_contype[world.floor_geom] = 0
         m.geom_conaffinity[world.floor_geom] = 0
     try:
-        return _run(cfg, world, speed, trajectory)
+        return _run(cfg, world, speed, trajectory, angle)
     finally:
         m.geom_contype[world.floor_geom], m.geom_conaffinity[world.floor_geom] = contype
 
 
-def _run(cfg: CalibrationConfig, world: _FixedTorso, speed: float, trajectory: str) -> SwingTrace:
+def _run(
+    cfg: CalibrationConfig, world: _FixedTorso, speed: float, trajectory: str, angle: float
+) -> SwingTrace:
     m = world.model
     d = mujoco.MjData(m)
     rng = np.random.default_rng(cfg.seed)
@@ -286,12 +327,14 @@ def _run(cfg: CalibrationConfig, world: _FixedTorso, speed: float, trajectory: s
     travel = cfg.lift + cfg.overshoot
     n_steps = int(math.ceil((travel / speed + cfg.hold) / cfg.ctrl_dt))
     s = np.minimum(speed * cfg.ctrl_dt * np.arange(1, n_steps + 1), travel) - cfg.lift
-    targets = _path_points(cfg, trajectory, s)
+    targets = _path_points(cfg, trajectory, s, angle)
     q_leg, status = kinematics_np.leg_ikt(targets, np.array([0.0, 0.0, -1.0]), cfg.leg)
     if np.any(status != kinematics_np.IKStatus.OK):  # __post_init__ checked the line
         raise RuntimeError(f"IKT failed along the path: statuses {sorted(set(status.tolist()))}")
     q_start, _ = kinematics_np.leg_ikt(
-        _path_points(cfg, trajectory, np.array(-cfg.lift)), np.array([0.0, 0.0, -1.0]), cfg.leg
+        _path_points(cfg, trajectory, np.array(-cfg.lift), angle),
+        np.array([0.0, 0.0, -1.0]),
+        cfg.leg,
     )
     goal = np.zeros(spec.NUM_JOINTS)
     goal[leg_slice] = q_start
@@ -300,21 +343,31 @@ def _run(cfg: CalibrationConfig, world: _FixedTorso, speed: float, trajectory: s
 
     times, errors, contacts = [], [], []
     contact_time = math.nan
-    read_at = cfg.read_substep
+    n = cfg.n_substeps
+    timing = bus.sim_timing(cfg.schedule, cfg.sim_dt)
+    weights = bus.read_weights(np, timing.read_position, n)[:, leg_slice]  # (n + 1, 4)
+    # The leg's reading instant: its Femur's, the joint the thesis reads first (4.2.1).
+    femur = spec.servo_id(cfg.leg, spec.FEMUR)
+    read_time = float(cfg.schedule.read[femur])
+    read_step = min(int(timing.read_position[femur]), n - 1)
+    previous = goal.copy()
     for k in range(n_steps):
+        t0 = float(d.time)
         goal[leg_slice] = q_leg[k]
-        read_q = None
-        for sub in range(cfg.n_substeps):
+        read_q = weights[0] * d.qpos[world.qpos_adr][leg_slice]
+        for sub in range(n):
             q, qd = d.qpos[world.qpos_adr], d.qvel[world.dof_adr]
-            d.ctrl[world.actuator_id] = servo_torque(goal, q, qd, cfg.servo)
+            following = bus.goals_in_substep(np, timing.write_substep, sub, goal, previous)
+            d.ctrl[world.actuator_id] = servo_torque(following, q, qd, cfg.servo)
             mujoco.mj_step(m, d)
+            read_q = read_q + weights[sub + 1] * d.qpos[world.qpos_adr][leg_slice]
             touching = d.sensordata[world.touch_adr[cfg.leg]] > 1e-3
             if touching and math.isnan(contact_time):
                 contact_time = float(d.time)
-            if sub == read_at:
-                read_q = d.qpos[world.qpos_adr][leg_slice].copy()
+            if sub == read_step:
                 contacts.append(bool(touching))
-                times.append(float(d.time))
+        times.append(t0 + read_time)
+        previous = goal.copy()
         noise = cfg.noise_ticks * rng.standard_normal(spec.JOINTS_PER_LEG)
         present = np.rint(read_q / spec.AX12_RAD_PER_TICK + noise)
         goal_ticks = np.rint(goal[leg_slice] / spec.AX12_RAD_PER_TICK)
@@ -345,10 +398,11 @@ class SeparationRow:
     """Free-air vs contact error of one control period, joint set, speed and trajectory.
 
     Attributes:
-        ctrl_dt: control period [s].
+        loop: the bus schedule and control period (:attr:`CalibrationConfig.loop`).
         joints: name of the joint set (:data:`JOINT_SETS`).
         speed: foottip speed [m/s].
         trajectory: trajectory name.
+        angle: the swing's direction about the vertical through J0 [deg].
         threshold: Table 6's threshold at this speed [ticks].
         free_max: largest mean error in free air while the target moves [ticks].
         contact_error: mean error at the first reading ``contact_delay`` or more after the
@@ -359,10 +413,11 @@ class SeparationRow:
         separated: ``free_max < threshold <= contact_error``.
     """
 
-    ctrl_dt: float
+    loop: str
     joints: str
     speed: float
     trajectory: str
+    angle: float
     threshold: float
     free_max: float
     contact_error: float
@@ -378,6 +433,7 @@ def separation(
     speed: float,
     trajectory: str,
     joints: str,
+    angle: float = 0.0,
 ) -> SeparationRow:
     """Summarise a free-air and a contact run of the same swing (see :class:`SeparationRow`)."""
     thr = threshold_for(speed)
@@ -396,32 +452,35 @@ def separation(
             latency = float(touch.time[above][0] - touch.contact_time)
     separated = bool(free_max < thr <= contact_error)  # False when contact_error is NaN
     return SeparationRow(
-        cfg.ctrl_dt, joints, speed, trajectory, thr, free_max, contact_error, contact_peak,
-        latency, separated,
+        cfg.loop, joints, speed, trajectory, round(math.degrees(angle), 6), thr, free_max,
+        contact_error, contact_peak, latency, separated,
     )  # fmt: skip
 
 
-Traces = dict[tuple[float, str, bool], SwingTrace]
-"""Swing traces keyed ``(speed, trajectory, floor)``."""
+Traces = dict[tuple[float, str, float, bool], SwingTrace]
+"""Swing traces keyed ``(speed, trajectory, angle [rad], floor)``."""
 
 
 def calibrate(cfg: CalibrationConfig) -> tuple[list[SeparationRow], Traces]:
-    """Run every speed and trajectory of ``cfg`` in free air and into the floor.
+    """Run every speed, trajectory and angle of ``cfg`` in free air and into the floor.
 
     Returns:
-        Summary rows (joint set, then speed, then trajectory) and the traces.
+        Summary rows (joint set, then speed, trajectory, angle) and the traces.
     """
     world = fixed_torso_model(cfg)
     traces: Traces = {}
     for speed in cfg.speeds:
         for traj in cfg.trajectories:
-            for floor in (False, True):
-                traces[(speed, traj, floor)] = simulate_swing(cfg, speed, traj, floor, world)
+            for a in cfg.angles:
+                for floor in (False, True):
+                    trace = simulate_swing(cfg, speed, traj, floor, world, angle=a)
+                    traces[(speed, traj, a, floor)] = trace
     rows = [
-        separation(cfg, traces[(v, t, False)], traces[(v, t, True)], v, t, joints)
+        separation(cfg, traces[(v, t, a, False)], traces[(v, t, a, True)], v, t, joints, a)
         for joints in JOINT_SETS
         for v in cfg.speeds
         for t in cfg.trajectories
+        for a in cfg.angles
     ]
     return rows, traces
 
@@ -430,23 +489,27 @@ def calibrate(cfg: CalibrationConfig) -> tuple[list[SeparationRow], Traces]:
 # Report
 # --------------------------------------------------------------------------------------------
 def plot_traces(cfg: CalibrationConfig, traces: Traces, joints: str, path: Path) -> Path:
-    """Mean error vs time per speed, free air and contact, with Table 6's thresholds."""
+    """Mean error vs time per speed, free air and contact, with Table 6's thresholds.
+
+    The first of ``cfg.angles`` only (the radial swing by default); the report's table has all.
+    """
     n = len(cfg.speeds)
     fig, axes = _report.new_figure(1, n, figsize=(4.0 * n, 3.4), squeeze=False)
     styles = {"down": "-", "slope45": "--"}
+    angle = cfg.angles[0]
     for ax, speed in zip(axes[0], cfg.speeds, strict=True):
         for traj in cfg.trajectories:
             style = styles.get(traj, ":")
             for floor, colour in ((False, "tab:blue"), (True, "tab:red")):
-                tr = traces[(speed, traj, floor)]
+                tr = traces[(speed, traj, angle, floor)]
                 label = f"{traj}, {'contact' if floor else 'free air'}"
                 err = tr.mean_error(JOINT_SETS[joints])
                 ax.plot(tr.time, err, style, color=colour, label=label, marker=".", ms=3)
-            tc = traces[(speed, traj, True)].contact_time
+            tc = traces[(speed, traj, angle, True)].contact_time
             if not math.isnan(tc):
                 ax.axvline(tc, color="grey", lw=0.6, ls=style)
         ax.axhline(threshold_for(speed), color="k", lw=1.2, label="Table 6 threshold")
-        ax.set_title(f"{speed:g} m/s, {cfg.ctrl_dt * 1e3:.0f} ms loop")
+        ax.set_title(f"{speed:g} m/s, {cfg.loop} loop, {math.degrees(angle):.0f} deg")
         ax.set_xlabel("time [s] (grey: first contact)")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel(f"mean |goal - present|, {joints} [ticks]")
@@ -462,10 +525,11 @@ def _servo_text(params: ServoParams) -> str:
 def rows_table(rows: Sequence[SeparationRow], contact_delay: float) -> str:
     """The summary rows as a Markdown table."""
     return _report.markdown_table(
-        ["loop [ms]", "joints", "speed [m/s]", "trajectory", "Table 6 threshold [ticks]",
+        ["loop", "joints", "speed [m/s]", "trajectory", "angle [deg]",
+         "Table 6 threshold [ticks]",
          "sim free-air max [ticks]", f"sim contact +{contact_delay * 1e3:.0f} ms [ticks]",
          "sim contact peak [ticks]", "detection latency [ms]", "separated"],
-        [[r.ctrl_dt * 1e3, r.joints, r.speed, r.trajectory, r.threshold, r.free_max,
+        [[r.loop, r.joints, r.speed, r.trajectory, r.angle, r.threshold, r.free_max,
           r.contact_error, r.contact_peak, r.latency * 1e3, r.separated] for r in rows],
     )  # fmt: skip
 
@@ -473,12 +537,18 @@ def rows_table(rows: Sequence[SeparationRow], contact_delay: float) -> str:
 def differences(rows: Sequence[SeparationRow]) -> list[str]:
     """An honest account, one bullet a line, of where the simulation agrees with Table 6."""
     lines = []
-    for (dt, joints), group in _groups(rows).items():
-        bad_free = [f"{r.speed:g} {r.trajectory}" for r in group if not r.free_max < r.threshold]
-        bad_contact = [
-            f"{r.speed:g} {r.trajectory}" for r in group if not r.contact_error >= r.threshold
+    for (loop, joints), group in _groups(rows).items():
+        bad_free = [
+            f"{r.speed:g} {r.trajectory} {r.angle:g} deg"
+            for r in group
+            if not r.free_max < r.threshold
         ]
-        head = f"{dt * 1e3:.0f} ms loop, {joints} mean:"
+        bad_contact = [
+            f"{r.speed:g} {r.trajectory} {r.angle:g} deg"
+            for r in group
+            if not r.contact_error >= r.threshold
+        ]
+        head = f"{loop} loop, {joints} mean:"
         if not bad_free and not bad_contact:
             lines.append(f"- {head} Table 6 separates free swing from contact at every speed.")
             continue
@@ -491,10 +561,10 @@ def differences(rows: Sequence[SeparationRow]) -> list[str]:
     return lines
 
 
-def _groups(rows: Sequence[SeparationRow]) -> dict[tuple[float, str], list[SeparationRow]]:
-    groups: dict[tuple[float, str], list[SeparationRow]] = {}
+def _groups(rows: Sequence[SeparationRow]) -> dict[tuple[str, str], list[SeparationRow]]:
+    groups: dict[tuple[str, str], list[SeparationRow]] = {}
     for r in rows:
-        groups.setdefault((r.ctrl_dt, r.joints), []).append(r)
+        groups.setdefault((r.loop, r.joints), []).append(r)
     return groups
 
 
@@ -511,10 +581,17 @@ def write_report(
     lines = [
         "# Servo model calibration (thesis 4.2.1, Fig. 15, Table 6)",
         "",
-        "Regulating error `|goal - present|` of a swinging leg, averaged over its joints, read "
-        f"{cfg.read_latency * 1e3:.1f} ms before the end of each control period and quantised to "
-        f"ticks, as the environment reads it. Torso welded; leg {cfg.leg}'s foottip driven with "
-        f"the IKT along a straight line, {cfg.lift * 1e3:.0f} mm before and "
+        "Regulating error `|goal - present|` of a swinging leg, averaged over its joints, each "
+        "joint read when its bus schedule samples it (`deploy.schedule`; the leg's Femur "
+        + ", ".join(
+            f"{c.loop}: {1e3 * float(c.schedule.error_age[spec.servo_id(c.leg, spec.FEMUR)]):.1f}"
+            " ms"
+            for c in cfgs
+        )
+        + " after its goal was written) and quantised to "
+        "ticks, as the environment and the runtime read it. Torso welded; "
+        f"leg {cfg.leg}'s foottip driven with the IKT along a straight line, "
+        f"{cfg.lift * 1e3:.0f} mm before and "
         f"{cfg.overshoot * 1e3:.0f} mm past the contact point (radial "
         f"{cfg.contact_point[0] * 1e3:.0f} mm, z {cfg.contact_point[1] * 1e3:.0f} mm in R0), once "
         "in free air and once into the floor. Thresholds: Table 6 "
@@ -540,8 +617,9 @@ def write_report(
         "servo model sets only the free-swing side.",
         "- The torso is welded; on the robot it stood on its other legs, whose compliance gives "
         "a little at contact (lower contact error).",
-        "- The thesis's bus loop read the servos one after another within its 48 ms loop; the "
-        "simulation reads the leg's joints at one instant, as the environment does.",
+        "- Table 6 is looked up at the foottip's Cartesian speed along its path: the thesis "
+        "plotted the errors 'in several Cartesian foottip speeds' and read the thresholds off "
+        "those plots (4.2.1).",
     ]
     text = "\n".join(lines) + "\n"
     _report.atomic_write_text(out / "report.md", text)
@@ -550,14 +628,14 @@ def write_report(
 
 def run(
     out: Path,
-    periods: Sequence[float] = (spec.CONTROL_PERIOD,),
+    loops: Sequence[str] = ("thesis",),
     **overrides: Any,
 ) -> tuple[list[SeparationRow], str]:
-    """Calibrate at every control period, write the plots and the report into ``out``.
+    """Calibrate under every loop, write the plots and the report into ``out``.
 
     Args:
         out: output folder (created).
-        periods: control periods to run [s].
+        loops: names of :data:`LOOPS` to run.
         **overrides: :class:`CalibrationConfig` fields.
 
     Returns:
@@ -566,13 +644,15 @@ def run(
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     cfgs, rows, figures = [], [], []
-    for dt in periods:
-        cfg = CalibrationConfig(ctrl_dt=dt, **overrides)
+    for loop in loops:
+        if loop not in LOOPS:
+            raise ValueError(f"loops must be among {tuple(LOOPS)}, got {loop!r}")
+        cfg = CalibrationConfig(bus_schedule=loop, ctrl_dt=LOOPS[loop], **overrides)
         r, traces = calibrate(cfg)
         cfgs.append(cfg)
         rows += r
         for joints in JOINT_SETS:
-            name = f"error_vs_time_{dt * 1e3:.0f}ms_{joints}.png"
+            name = f"error_vs_time_{loop}_{joints}.png"
             plot_traces(cfg, traces, joints, out / name)
             figures.append(name)
     text = write_report(cfgs, rows, figures, out, time.perf_counter() - t0)
@@ -586,22 +666,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--speeds", type=float, nargs="+", default=None, help="foottip speeds [m/s]")
     ap.add_argument("--trajectories", nargs="+", default=None, choices=tuple(TRAJECTORIES))
     ap.add_argument(
-        "--periods",
-        type=float,
-        nargs="+",
-        default=[spec.CONTROL_PERIOD, LocomotionConfig().ctrl_dt],
-        help="control periods [s] (default: the thesis's 50 ms loop and the env's ctrl_dt)",
+        "--loops", nargs="+", default=list(LOOPS), choices=tuple(LOOPS), help="bus schedules"
     )
-    ap.add_argument("--read-latency", type=float, default=_DEFAULT_LATENCY, help="[s]")
+    ap.add_argument("--read-delay", type=float, default=0.0, help="extra read delay [s]")
     ap.add_argument("--noise-ticks", type=float, default=0.0, help="reading noise [ticks]")
     args = ap.parse_args(argv)
-    kw: dict[str, Any] = {"read_latency": args.read_latency, "noise_ticks": args.noise_ticks}
+    kw: dict[str, Any] = {"read_delay": args.read_delay, "noise_ticks": args.noise_ticks}
     if args.speeds:
         kw["speeds"] = tuple(args.speeds)
     if args.trajectories:
         kw["trajectories"] = tuple(args.trajectories)
     out = _report.out_dir(NAME, args.out)
-    _, text = run(out, tuple(args.periods), **kw)
+    _, text = run(out, tuple(args.loops), **kw)
     print(text)
     print(f"wrote {out / 'report.md'}")
     return 0

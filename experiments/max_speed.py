@@ -110,6 +110,7 @@ class Loop:
     Attributes:
         name: label in the report.
         ctrl_dt: control period of the environment and the gait [s].
+        bus_schedule: the environment's bus schedule (:mod:`deploy.schedule`).
         lift_height: swing lift [m]; one period's swing step must stay below it (the gait's
             rule), which caps the foottip speed at ``lift_height / ctrl_dt``.
         speeds: swing foottip speeds of the grid [m/s].
@@ -119,11 +120,12 @@ class Loop:
     ctrl_dt: float
     lift_height: float
     speeds: tuple[float, ...]
+    bus_schedule: str = "runtime"
 
 
 LOOPS = {
     "env": Loop("environment loop", default_config().ctrl_dt, 0.03, (0.5, 0.8, 1.1, 1.4)),
-    "thesis": Loop("thesis loop", spec.CONTROL_PERIOD, 0.04, (0.4, 0.6, 0.78)),
+    "thesis": Loop("thesis loop", spec.CONTROL_PERIOD, 0.04, (0.4, 0.6, 0.78), "thesis"),
 }
 """The environment's 20 ms loop, and the thesis's 50 ms one (with the 40 mm lift that lets the
 swing reach 0.78 m/s under the gait's step rule; 50 mm is outside the workspace)."""
@@ -162,7 +164,8 @@ def measure(
         points.append(None)
         params += ps
     if params:
-        env = gait_env(len(params), seed=0, nthread=nthread, ctrl_dt=loop.ctrl_dt)
+        env = gait_env(len(params), seed=0, nthread=nthread, ctrl_dt=loop.ctrl_dt,
+                       bus_schedule=loop.bus_schedule)  # fmt: skip
         r = gait_policy.rollout(env, params, steps)
         speed, fell = walk_speeds(r, warmup)
     out, k = [], 0

@@ -49,7 +49,6 @@ import mujoco
 import numpy as np
 
 from envs import hantr_model as hm
-from envs.locomotion import RandomizationConfig
 from envs.servo import ServoParams, servo_torque
 from experiments import _report
 from hantr_rl import kinematics_np, spec
@@ -82,7 +81,9 @@ class SlopeConfig:
         settle: time at zero tilt before the ramp [s].
         ctrl_dt: control period [s] (the thesis's 48 ms loop).
         sim_dt: physics step [s].
-        read_latency: age of the joint reading at the end of a period [s] (env's mid-range).
+        read_latency: age of the joint reading at the end of a period [s]. The slope loop
+            keeps one reading instant for all joints (the mid-point of the environment's former
+            2-12 ms read age); it does not yet run a :mod:`deploy.schedule` bus schedule.
         slip_speed: torso speed that counts as slipping [m/s]; MuJoCo's soft-contact creep at
             the model's ``impratio`` stays well below it until the friction limit.
         slip_window: time over which that speed is averaged [s].
@@ -106,7 +107,7 @@ class SlopeConfig:
     settle: float = 1.0
     ctrl_dt: float = spec.SLOPE_CONTROL_PERIOD
     sim_dt: float = 0.002
-    read_latency: float = float(np.mean(RandomizationConfig().read_latency))
+    read_latency: float = 0.007
     slip_speed: float = 0.01
     slip_window: float = 0.5
     tip_angle: float = math.radians(10.0)
@@ -258,7 +259,8 @@ def run_slope(cfg: SlopeConfig, mode: str, seed: int) -> SlopeResult:
         g_world = _GRAVITY * (math.sin(angle) * downhill + math.cos(angle) * _DOWN)
         m.opt.gravity[:] = g_world
         o = _gravity_in_r0(d, idx, g_world) if mode == "4dof" else _DOWN
-        q, status = kinematics_np.body_ikt(feet, o)
+        # 4 DoF "was allowed to reach under the robot body" (thesis 4.3); 3 DoF was not.
+        q, status = kinematics_np.body_ikt(feet, o, reach_under=mode == "4dof")
         ok = status == kinematics_np.IKStatus.OK
         if not ok.all() and math.isnan(ikt_angle):
             ikt_angle = angle

@@ -15,9 +15,13 @@ The gait, in the torso frame R0 (z up), the direction of travel ``d`` an angle i
 - In segment C only, a leg's strike is detected when its mean absolute regulating error
   ``|goal - present|`` [ticks] over its four joints exceeds ``threshold_ticks`` (thesis 4.2,
   Table 6; :func:`step` also takes per-leg thresholds, e.g. from :mod:`hantr_rl.thresholds`).
-  A striking leg is frozen where it touched (its measured foottip, the direct
-  kinematics of the present reading) and joins the support set (segment J) for the rest of the
-  stride. In ``non_adaptive`` mode nothing is detected and C ends on the nominal support plane.
+  A striking leg joins the support set (segment J) for the rest of the stride, frozen by one
+  of :data:`FREEZE_RULES` (thesis 4.2.2: "we fix current position to former supporting legs";
+  which position it does not say): ``measured``, where it touched (the direct kinematics of the
+  present reading); ``commanded``, its commanded target at detection; ``restore``, measured,
+  and every support leg then returns to the nominal support plane at ``restore_speed``, so the
+  torso comes back to its commanded height. In ``non_adaptive`` mode nothing is detected and C
+  ends on the nominal support plane.
 - Support legs (S and J) translate the support polygon against ``d`` at the speed that moves it
   one stride per nominal swing, as far as the workspace allows: a step that would put any support
   leg outside its workspace (IKT not OK, or outside the cable-safe joint limits) is not taken.
@@ -52,6 +56,9 @@ SEGMENT_NAMES = ("S", "A", "B", "C", "J")
 """Letters of the segments by code: the thesis's S, A, B, C and J (landed, now supporting)."""
 
 MODES = ("adaptive", "non_adaptive")
+FREEZE_RULES = ("measured", "commanded", "restore")
+"""How a striking leg is frozen (see the module docstring); codes 0, 1, 2 in :class:`GaitArrays`."""
+FREEZE_MEASURED, FREEZE_COMMANDED, FREEZE_RESTORE = range(len(FREEZE_RULES))
 
 DEFAULT_CONTROL_PERIOD = 0.02
 """Default control period [s]: the simulated environment's ``LocomotionConfig.ctrl_dt`` (a test
@@ -104,6 +111,14 @@ class GaitParams:
         threshold_ticks: strike threshold on the mean absolute regulating error of a leg
             [ticks]; ``None``: Table 6 interpolated at ``foottip_speed``.
         mode: ``"adaptive"`` (strike detection in C) or ``"non_adaptive"`` (fixed foot height).
+        freeze: where a striking leg is frozen, one of :data:`FREEZE_RULES`. Default
+            ``restore``, chosen by measurement (``experiments.adaptive``, 32 paired seeds, the
+            thesis's loop; the README): it keeps the torso at its commanded height (196 mm
+            against the non-adaptive gait's 197 mm), where ``measured`` ratchets it down
+            (187 mm) and ``commanded`` lifts it (209 mm) and stops legs in mid-air 6 times as
+            often (strike precision 0.40 against 0.90).
+        restore_speed: with ``freeze="restore"``, the vertical speed at which support legs
+            return to the nominal support plane [m/s].
         control_period: time between two calls of ``step`` [s].
         foot_orientation: ideal foottip orientation ``o`` for the IKT, R0, any length.
     """
@@ -118,6 +133,8 @@ class GaitParams:
     stance_radius: float | None = None
     threshold_ticks: float | None = None
     mode: Literal["adaptive", "non_adaptive"] = "adaptive"
+    freeze: Literal["measured", "commanded", "restore"] = "restore"
+    restore_speed: float = 0.02
     control_period: float = DEFAULT_CONTROL_PERIOD
     foot_orientation: tuple[float, float, float] = field(default=(0.0, 0.0, -1.0))
 
@@ -139,6 +156,11 @@ class GaitParams:
             return float(v)
 
         need(self.mode in MODES, f"mode must be one of {MODES}, got {self.mode!r}")
+        need(
+            self.freeze in FREEZE_RULES,
+            f"freeze must be one of {FREEZE_RULES}, got {self.freeze!r}",
+        )
+        need(num("restore_speed") > 0.0, f"restore_speed must be > 0 m/s, got {self.restore_speed}")
         need(num("stride") >= 0.0, f"stride must be >= 0 m, got {self.stride}")
         need(num("lift_height") > 0.0, f"lift_height must be > 0 m, got {self.lift_height}")
         need(num("descent_depth") >= 0.0, f"descent_depth must be >= 0 m, got {self.descent_depth}")
@@ -284,6 +306,8 @@ class GaitArrays(NamedTuple):
     direction: Any
     threshold_ticks: Any
     adaptive: Any
+    freeze: Any
+    restore_speed: Any
     control_period: Any
     footprints: Any
     foot_orientation: Any
@@ -322,6 +346,8 @@ def to_arrays(xp: Any, params: GaitParams, dtype: Any) -> GaitArrays:
         direction=xp.asarray(params.direction, dtype=dtype),
         threshold_ticks=xp.asarray(params.resolved_threshold_ticks, dtype=dtype),
         adaptive=xp.asarray(params.adaptive),
+        freeze=xp.asarray(FREEZE_RULES.index(params.freeze), dtype=xp.int32),
+        restore_speed=xp.asarray(params.restore_speed, dtype=dtype),
         control_period=xp.asarray(params.control_period, dtype=dtype),
         footprints=xp.asarray(params.footprints(), dtype=dtype),
         foot_orientation=xp.asarray(params.foot_orientation, dtype=dtype),
@@ -523,7 +549,8 @@ def step(
         spec.NUM_LEGS, spec.JOINTS_PER_LEG
     )
     measured = _kc.leg_dkt(xp, q_present, legs)  # where the feet really are
-    feet = xp.where(strike[:, None], measured, feet)
+    to_measured = strike & (p.freeze != FREEZE_COMMANDED)
+    feet = xp.where(to_measured[:, None], measured, feet)
     seg = xp.where(strike, JOINED, seg)
 
     # 2. Stride switch once every swinging leg has joined the support.
@@ -542,6 +569,11 @@ def step(
     )
     shift = -(v_support * p.control_period) * d
     candidate = xp.where(support[:, None], feet + shift, feet)
+    # "restore": support legs also return to the nominal plane, at most restore_speed.
+    dz_max = p.restore_speed * p.control_period
+    dz = xp.clip(z_plane - candidate[:, 2], -dz_max, dz_max)
+    restoring = support & (p.freeze == FREEZE_RESTORE)
+    candidate = _with_z(xp, candidate, candidate[:, 2] + xp.where(restoring, dz, 0.0 * dz))
     _, ok_c = _ik(xp, candidate, p.foot_orientation)
     moved = xp.all(xp.where(support, ok_c, True))
     feet = xp.where(moved, candidate, feet)

@@ -40,9 +40,12 @@ class IKStatus(enum.IntEnum):
     NONFINITE = 1
     """The target or orientation contains NaN or inf."""
     SINGULAR = 2
-    """``o`` is zero or parallel to ``c - J0`` (eq. 6): the Femur-Tibia plane is undefined."""
+    """``o`` is zero, or within ``spec.IKT_MIN_PLANE_ANGLE`` of the line from J0 to ``c``
+    (eq. 6): the Femur-Tibia plane is undefined or too sensitive to the target to command."""
     BEHIND_J0 = 3
-    """The target is not on the J0 z-positive (radially outward) side of the leg (thesis 3.2.2)."""
+    """The target is not on the J0 z-positive (radially outward) side of the leg; only with
+    ``reach_under=False`` (thesis 3.2.2's restriction, the 3-DoF mode's "no reach under the
+    torso")."""
     TOO_FAR = 4
     """Femur and Tibia cannot reach: ``d >= f + t`` (eq. 13 to 16)."""
     TOO_CLOSE = 5
@@ -311,14 +314,25 @@ def leg_reachable(
 # --------------------------------------------------------------------------------------------
 # Inverse kinematics with the ideal foottip orientation (eq. 6 to 19, as in hantr-facts.md)
 # --------------------------------------------------------------------------------------------
-def leg_ikt(xp: Any, c: Any, o: Any, leg: Any) -> tuple[Any, Any]:
+def leg_ikt(xp: Any, c: Any, o: Any, leg: Any, *, reach_under: bool = True) -> tuple[Any, Any]:
     """Joint angles that put the foottip of ``leg`` at ``c`` with the FTP containing ``o``.
+
+    The equations solve one branch of the leg's joint space (the one the thesis chooses): Coxa
+    within +-90 deg (eq. 7's directionless plane normal, n_x >= 0 in J0 coordinates) and the
+    knee bent upwards (eq. 17's "upper" point, Tibia angle below its straight-knee value
+    ``-theta_3``). On that branch every target is solved, inside J0's radius (under the torso)
+    as well as outside; the only refusals are the singular set (``o`` within
+    ``spec.IKT_MIN_PLANE_ANGLE`` of ``c - J0``), targets out of the Femur-Tibia annulus, and
+    non-finite input.
 
     Args:
         xp: array namespace.
         c: target foottip position in R0 [m], (..., 3).
         o: ideal foottip orientation, a free vector in R0 (any length), (..., 3).
         leg: leg index 0..5, an int or an integer array broadcastable with ``c[..., 0]``.
+        reach_under: solve targets radially inside J0 too (default). ``False`` refuses them
+            with ``BEHIND_J0``: the thesis's 3.2.2 restriction, which its 4-DoF slope gait
+            lifted ("was allowed to reach under the robot body") and its 3-DoF one kept.
 
     Returns:
         ``(q, status)``: ``q`` (..., 4) [rad], finite for every input; ``status`` (...,) int32
@@ -332,8 +346,8 @@ def leg_ikt(xp: Any, c: Any, o: Any, leg: Any) -> tuple[Any, Any]:
     shape = xp.broadcast_shapes(c.shape[:-1], o.shape[:-1], xp.shape(leg))
     c = xp.broadcast_to(c, shape + (3,))
     o = xp.broadcast_to(o, shape + (3,))
-    eps = spec.KINEMATICS_EPS
     f, t = spec.FEMUR_LENGTH, spec.TIBIA_LENGTH
+    sin_guard = math.sin(spec.IKT_MIN_PLANE_ANGLE)
 
     finite = xp.all(xp.isfinite(c), axis=-1) & xp.all(xp.isfinite(o), axis=-1)
     # Stand-in target: straight out and down, o = -z, valid for every leg.
@@ -364,9 +378,9 @@ def leg_ikt(xp: Any, c: Any, o: Any, leg: Any) -> tuple[Any, Any]:
     n2 = n[0] * n[0] + n[1] * n[1] + n[2] * n[2]  # eq. 6, before normalising
     vv = vs[0] * vs[0] + vs[1] * vs[1] + vs[2] * vs[2]
     ww = ws[0] * ws[0] + ws[1] * ws[1] + ws[2] * ws[2]
-    # |v x o| = |v||o| sin(angle): singular when the sine falls below eps.
-    singular = v_zero | w_zero | ~(n2 > (eps * eps) * vv * ww)
-    behind = ~(vs[2] > _BEHIND_EPS)
+    # |v x o| = |v||o| sin(angle): singular when the angle falls below the guard.
+    singular = v_zero | w_zero | ~(n2 > (sin_guard * sin_guard) * vv * ww)
+    behind = ~(vs[2] > _BEHIND_EPS) if not reach_under else None
 
     ok_n = ~singular
     n2s = xp.where(ok_n, n2, 1.0)
@@ -429,7 +443,8 @@ def leg_ikt(xp: Any, c: Any, o: Any, leg: Any) -> tuple[Any, Any]:
         (singular, IKStatus.SINGULAR),
         (~finite, IKStatus.NONFINITE),
     ):  # later entries take precedence
-        status = xp.where(bad, int(code), status)
+        if bad is not None:
+            status = xp.where(bad, int(code), status)
     solved = (status == int(IKStatus.OK)) | (status == int(IKStatus.JOINT_LIMITS))
     q = xp.where(solved[..., None], q, 0.0)
     return q, status

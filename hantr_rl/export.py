@@ -248,6 +248,7 @@ def contract(task: Any, algorithm: str, obs_size: int, action_size: int) -> dict
         "format_version": FORMAT_VERSION,
         "versions": versions,
         "control_period": cfg.ctrl_dt,
+        "bus_schedule": task.schedule.to_json(),
         "servo_ids": [int(i) for i in spec.SERVO_IDS],
         "default_pose": [float(v) for v in np.asarray(task.home_q).reshape(-1)],
         "joint_lower": [float(v) for v in task.goal_lo],

@@ -117,13 +117,16 @@ def leg_reachable(
     return _core.leg_reachable(jnp, _float(q), cable_safe=cable_safe, dof3=dof3, tol=tol)
 
 
-def leg_ikt(c: jax.Array, o: jax.Array, leg: int | jax.Array) -> tuple[jax.Array, jax.Array]:
+def leg_ikt(
+    c: jax.Array, o: jax.Array, leg: int | jax.Array, *, reach_under: bool = True
+) -> tuple[jax.Array, jax.Array]:
     """Inverse kinematics with the ideal foottip orientation constraint (thesis eq. 6 to 19).
 
     The Femur-Tibia plane is the plane through J0 that contains ``c`` and the direction ``o``;
     Coxa and Trochanter set that plane (Coxa always within +-90 deg, so the cable-safe limit holds),
     Femur and Tibia solve the planar circle intersection with the knee "up" (concave leg).
-    ``o = [0, 0, -1]`` gives ``q0 = 0``, the thesis's 3-DoF (PhantomX-like) mode.
+    ``o = [0, 0, -1]`` gives ``q0 = 0``, the thesis's 3-DoF (PhantomX-like) mode. Targets under
+    the torso (radially inside J0) are solved unless ``reach_under`` is False.
 
     Total: no NaN or inf for any input, and finite gradients w.r.t. ``c`` and ``o``.
 
@@ -131,6 +134,8 @@ def leg_ikt(c: jax.Array, o: jax.Array, leg: int | jax.Array) -> tuple[jax.Array
         c: target foottip position in R0 [m], (..., 3).
         o: ideal foottip orientation, a free vector in R0 of any length, (..., 3).
         leg: leg index 0..5, broadcastable with ``c[..., 0]``.
+        reach_under: solve targets radially inside J0 (default); False refuses them with
+            ``BEHIND_J0`` (thesis 3.2.2's restriction, kept by its 3-DoF slope gait).
 
     Returns:
         ``(q, status)``: joint angles (..., 4) [rad] and an int32 :class:`IKStatus` (...,).
@@ -138,7 +143,7 @@ def leg_ikt(c: jax.Array, o: jax.Array, leg: int | jax.Array) -> tuple[jax.Array
         solution outside the limits, for every other failure ``q`` is zero.
     """
     _check_leg(leg)
-    return _core.leg_ikt(jnp, _float(c), _float(o), leg)
+    return _core.leg_ikt(jnp, _float(c), _float(o), leg, reach_under=reach_under)
 
 
 def body_dkt(q: jax.Array) -> jax.Array:
@@ -149,7 +154,9 @@ def body_dkt(q: jax.Array) -> jax.Array:
     return _core.leg_dkt(jnp, q, _LEGS)
 
 
-def body_ikt(c: jax.Array, o: jax.Array) -> tuple[jax.Array, jax.Array]:
+def body_ikt(
+    c: jax.Array, o: jax.Array, *, reach_under: bool = True
+) -> tuple[jax.Array, jax.Array]:
     """IKT of all six legs: ``c`` (..., 6, 3) [m], ``o`` (..., 3) or (..., 6, 3).
 
     Returns ``q`` (..., 6, 4) [rad] and ``status`` (..., 6); see :func:`leg_ikt`.
@@ -157,4 +164,4 @@ def body_ikt(c: jax.Array, o: jax.Array) -> tuple[jax.Array, jax.Array]:
     o = _float(o)
     if o.ndim == 1 or o.shape[-2:] != (spec.NUM_LEGS, 3):
         o = o[..., None, :]
-    return _core.leg_ikt(jnp, _float(c), o, _LEGS)
+    return _core.leg_ikt(jnp, _float(c), o, _LEGS, reach_under=reach_under)

@@ -74,13 +74,17 @@ def leg_reachable(
     return _core.leg_reachable(np, _float(q), cable_safe=cable_safe, dof3=dof3, tol=tol)
 
 
-def leg_ikt(c: np.ndarray, o: np.ndarray, leg: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def leg_ikt(
+    c: np.ndarray, o: np.ndarray, leg: int | np.ndarray, *, reach_under: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Inverse kinematics with an ideal foottip orientation (thesis eq. 6 to 19).
 
     Args:
         c: target foottip in R0 [m], (..., 3).
         o: ideal foottip orientation in R0 (any length), (..., 3); ``[0, 0, -1]`` gives q0 = 0.
         leg: leg index 0..5 (int or integer array).
+        reach_under: solve targets radially inside J0 (default); False refuses them with
+            ``BEHIND_J0`` (thesis 3.2.2's restriction, kept by its 3-DoF slope gait).
 
     Returns:
         ``(q, status)``: joint angles (..., 4) [rad], always finite, and an int32
@@ -88,7 +92,7 @@ def leg_ikt(c: np.ndarray, o: np.ndarray, leg: int | np.ndarray) -> tuple[np.nda
     """
     _core.check_leg(leg)
     with np.errstate(all="ignore"):  # masked-out lanes may compute inf before being replaced
-        return _core.leg_ikt(np, _float(c), _float(o), leg)
+        return _core.leg_ikt(np, _float(c), _float(o), leg, reach_under=reach_under)
 
 
 def body_dkt(q: np.ndarray) -> np.ndarray:
@@ -99,7 +103,9 @@ def body_dkt(q: np.ndarray) -> np.ndarray:
     return _core.leg_dkt(np, q, _LEGS)
 
 
-def body_ikt(c: np.ndarray, o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def body_ikt(
+    c: np.ndarray, o: np.ndarray, *, reach_under: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """IKT of all six legs: ``c`` (..., 6, 3) [m], ``o`` (..., 3) or (..., 6, 3).
 
     Returns ``q`` (..., 6, 4) [rad] and ``status`` (..., 6); see :func:`leg_ikt`.
@@ -108,4 +114,4 @@ def body_ikt(c: np.ndarray, o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if o.ndim == 1 or o.shape[-2:] != (spec.NUM_LEGS, 3):
         o = o[..., None, :]
     with np.errstate(all="ignore"):
-        return _core.leg_ikt(np, _float(c), o, _LEGS)
+        return _core.leg_ikt(np, _float(c), o, _LEGS, reach_under=reach_under)

@@ -186,6 +186,15 @@ HOME_JOINT_ANGLES.setflags(write=False)
 KINEMATICS_EPS: Final = 1e-5
 """Relative epsilon for floating-point comparisons in the kinematics (thesis 3.2.2)."""
 
+IKT_MIN_PLANE_ANGLE: Final = 5.0 * _DEG
+"""The IKT's guard of eq. 6 [rad]: a target whose ideal orientation ``o`` lies closer than this
+to the line from J0 to the foottip is refused as singular. The Femur-Tibia plane's normal is
+``(c - J0) x o / |(c - J0) x o|``, so its sensitivity to the target is ``1 / (|c - J0| sin a)``
+at angle ``a``: at 5 deg and the leg's typical 0.25 m from J0 a 1 mm target error turns the
+plane (and Coxa or Trochanter) by 2.6 deg, 9 ticks; at the thesis's bare epsilon it would be
+hundreds of radians. The thesis: "we must restrict operations of HAntR so this situation does
+not happen" (3.2.2)."""
+
 # --------------------------------------------------------------------------------------------
 # Dynamixel AX-12A (datasheet, thesis 3.1)
 # --------------------------------------------------------------------------------------------
@@ -211,6 +220,30 @@ AX12_VOLTAGE_MAX: Final = 12.0
 """Highest supply voltage the servo is specified for [V]."""
 AX12_TEMPERATURE_LIMIT: Final = 70.0
 """Factory temperature limit [deg C]."""
+AX12_FACTORY_PUNCH: Final = 32
+"""Factory value of the Punch register (48), of 1023 full duty."""
+AX12_FACTORY_COMPLIANCE_MARGIN: Final = 1
+"""Factory CW/CCW Compliance Margin (registers 26, 27) [ticks]."""
+AX12_FACTORY_COMPLIANCE_SLOPE: Final = 32
+"""Factory CW/CCW Compliance Slope (registers 28, 29) [ticks]."""
+
+# --------------------------------------------------------------------------------------------
+# Battery (thesis 2, specification 7, and 4.3.1): three lithium cells in series feed the servos
+# --------------------------------------------------------------------------------------------
+PACK_CELLS: Final = 3
+"""Cells in series in HAntR's battery pack."""
+LITHIUM_CELL_NOMINAL_VOLTAGE: Final = 3.7
+"""A lithium-ion cell's nominal voltage [V]."""
+LITHIUM_CELL_MAX_VOLTAGE: Final = 4.2
+"""A fully charged lithium-ion or lithium-polymer cell [V]."""
+PACK_NOMINAL_VOLTAGE: Final = PACK_CELLS * LITHIUM_CELL_NOMINAL_VOLTAGE
+"""The servos' supply on the robot, 11.1 V: below the AX-12A's 12 V rating, so its stall
+torque and no-load speed are 7.5 % lower than the datasheet's."""
+PACK_MAX_VOLTAGE: Final = PACK_CELLS * LITHIUM_CELL_MAX_VOLTAGE
+"""A charged pack, 12.6 V [V]."""
+PACK_VOLTAGE_RANGE: Final = (10.0, PACK_MAX_VOLTAGE)
+"""Supply voltage over a run [V]: a charged pack down to 3.33 V a cell, the domain
+randomisation's range."""
 
 
 def rad_to_ticks(q: np.ndarray | float) -> np.ndarray:

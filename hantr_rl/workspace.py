@@ -166,7 +166,8 @@ def plot_xz_section(path: str, leg: int = 0, n_rays: int = 181) -> tuple[Frontie
     x, z = to_plane(frames[:, :3, 3])
     ax.plot(x, z, "k-o", lw=2, ms=4, label="leg at q = 0 (J0, J1, J2, knee, E)")
     ax.plot(*to_plane(spec.WORKSPACE_PIVOT_X * radial), "g+", ms=10, label="pivot P")
-    ax.axvline(1e3 * spec.MOUNT_RADIUS, color="grey", ls=":", lw=1, label="J0 plane (IKT limit)")
+    j0_plane = 1e3 * spec.MOUNT_RADIUS
+    ax.axvline(j0_plane, color="grey", ls=":", lw=1, label="J0 plane (the 3-DoF limit)")
     ax.set_xlabel("radial distance from the torso centre [mm]")
     ax.set_ylabel("z in R0 [mm]")
     ax.set_title(f"HAntR leg {leg}: workspace section, o = [0, 0, -1] (thesis Fig. 13, eq. 20)")

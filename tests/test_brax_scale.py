@@ -6,12 +6,17 @@ enough to be split over XLA:CPU's intra-op thread pool (24 or more HAntR environ
 epoch; :class:`envs.wrappers.VmapModelWrapper` now runs such batches in chunks that stay below
 the split. The run here is as small as Brax allows at 64 environments (one minibatch of 64
 two-step unrolls, one update, two iterations) and goes in a subprocess with a timeout, so a
-deadlock fails the test instead of hanging the suite. Compiling the training epoch is most of
-its time; the subprocess keeps its compiled programs in JAX's persistent cache
-(``JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/hantr-rl/jax``), so later runs skip most of
-it. That is why the run has ``brax.episode_stats=false``: JAX does not cache an executable
-that has host callbacks, and the episode tap is one. Measured on the 2-core machine with other
-work running (load average 3.5 to 4.9): 408 s with an empty cache, 91 s with a warm one.
+deadlock fails the test instead of hanging the suite. Compiling the reset and the training
+epoch is most of its time; the subprocess keeps its compiled programs in JAX's persistent cache
+(``JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/hantr-rl/jax``), so the warm-start resume that
+follows loads them instead of compiling them again (it keeps the first run's environment models,
+which are constants of the programs; the test checks that the resume adds no entry to the
+cache), and so do later runs. That is why the run has ``brax.episode_stats=false``: JAX does
+not cache an executable that has host callbacks, and the episode tap is one. Measured on the
+2-core machine with other work on the second core: 291 to 302 s with an empty cache, 82 s with
+a warm one; it was 584 s cold when the resume compiled every program anew and Brax's unused
+evaluator compiled a reset of 128 environments in both runs (see
+``hantr_rl.training.brax_ppo._NoEvalEnv``).
 
 The chunked vmap itself is checked against one plain vmap on a toy environment (no compile of
 MJX), and the chunk sizes against jaxlib's split threshold.
@@ -62,7 +67,7 @@ TIMEOUT_S = 900
 
 _SCRIPT = textwrap.dedent(
     """
-    import json, sys
+    import json, os, sys
     import jax
     from envs import cpu_lapack
     from hantr_rl.training.brax_ppo import make_env
@@ -72,15 +77,19 @@ _SCRIPT = textwrap.dedent(
     cfg = load_config(None, overrides)
     hist = []
     train(cfg, run_dir, progress=False, on_iteration=lambda i, m: hist.append([i, m]))
-    # Warm-start resume: one more iteration from the latest parameters. Its training epoch is
-    # the same program, so it comes from the persistent compilation cache.
+    # Warm-start resume: one more iteration from the latest parameters. Its reset and training
+    # epoch are the first run's programs (the same models), so they come from the persistent
+    # compilation cache: a program compiled anew would add an entry to it.
+    cache = os.environ["JAX_COMPILATION_CACHE_DIR"]
+    entries = set(os.listdir(cache))
     resumed = []
     train(resume=run_dir, resume_overrides=[f"iterations={cfg.iterations + 1}"],
           progress=False, on_iteration=lambda i, m: resumed.append(i))
+    new_entries = sorted(set(os.listdir(cache)) - entries)
     chunk = cpu_lapack.chunk_size(cfg.num_envs, make_env(cfg).sys.nv)
     with open(run_dir + "/test_result.json", "w") as f:
         json.dump({"devices": jax.local_device_count(), "history": hist, "chunk": chunk,
-                   "resumed": resumed}, f)
+                   "resumed": resumed, "resume_new_cache_entries": new_entries}, f)
     """
 )
 
@@ -124,6 +133,7 @@ def test_brax_64_envs_one_device_finishes(tmp_path):
     assert [i for i, _ in result["history"]] == list(range(ITERATIONS))
     assert all(np.isfinite(m["value_loss"]) for _, m in result["history"])
     assert result["resumed"] == [ITERATIONS]  # the resumed run counts on from the checkpoint
+    assert result["resume_new_cache_entries"] == []  # the resume compiled nothing anew
     assert [k for k, _ in checkpoints(run_dir)] == list(range(ITERATIONS + 2))
 
 

@@ -90,6 +90,11 @@ def test_exported_contract_parses(contract: dict[str, Any], task: Any) -> None:
     np.testing.assert_array_equal(c.default_pose, np.asarray(task.home_q).reshape(-1))
     np.testing.assert_array_equal(c.default_pose, spec.HOME_JOINT_ANGLES)
     assert not c.needs_imu
+    # The bus schedule the simulator trained under travels with the policy.
+    assert c.bus_schedule is not None and c.bus_schedule.name == task.schedule.name
+    np.testing.assert_array_equal(c.bus_schedule.read, task.schedule.read)
+    old = {k: v for k, v in contract.items() if k != "bus_schedule"}
+    assert parse_contract(old).bus_schedule is None  # bundles exported before it
 
 
 @pytest.mark.parametrize("activation", ["elu", "tanh", "relu"])
@@ -234,6 +239,8 @@ def test_foottip_zero_action_is_the_home_pose(tmp_path: Path, contract: dict) ->
         (lambda c: c["action"].update(mode="torque"), "action.mode"),
         (lambda c: c.update(servo_ids=list(range(23))), "permutation"),
         (lambda c: c.pop("default_pose"), "default_pose"),
+        (lambda c: c["bus_schedule"].update(period=0.05), "bus_schedule.period"),
+        (lambda c: c["bus_schedule"].update(order=[0] * 24), "bus_schedule"),
     ],
 )
 def test_bad_contracts_say_what_is_wrong(contract: dict, change: Any, message: str) -> None:

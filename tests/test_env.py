@@ -47,8 +47,13 @@ def mjx_env(task):
 def test_config_validation():
     with pytest.raises(ValueError, match="whole multiple of sim_dt"):
         override(default_config(), {"ctrl_dt": 0.021})
-    with pytest.raises(ValueError, match="read_latency"):
-        override(default_config(), {"randomization.read_latency": [0.0, 0.05]})
+    with pytest.raises(ValueError, match="read_delay"):
+        override(default_config(), {"randomization.read_delay": [0.0, 0.05]})
+    with pytest.raises(ValueError, match="supply_voltage"):
+        override(default_config(), {"randomization.supply_voltage": [0.0, 12.0]})
+    with pytest.raises(ValueError, match="bus_schedule='thesis'.*period"):
+        override(default_config(), {"bus_schedule": "thesis"})  # 24 slots of 2 ms in 20 ms
+    assert override(default_config(), {"bus_schedule": "thesis", "ctrl_dt": 0.05}).n_substeps == 25
     with pytest.raises(ValueError, match="unknown config key"):
         override(default_config(), {"reward.scales.speed": 1.0})
     with pytest.raises(ValueError, match="expected a number"):

@@ -16,8 +16,14 @@ from envs import hantr_model as hm
 from experiments import _report, adaptive, calibration, max_speed, slope
 from hantr_rl import spec
 
-CAL_SPEED = 0.3
+CAL_SPEED = 0.1
 """Foottip speed of the fast calibration test [m/s] (a Table 6 row)."""
+TABLE6_FREE_SWING_TOLERANCE = 0.2
+"""Table 6 was read off the robot's plots just above the free-swing error at the thesis's
+reading time (4.2.1); the simulated free swing must come within this share of it [-]."""
+READ_TIME_EFFECT = 1.5
+"""Read 1.5 ms after the write (thesis) rather than 14 ms (runtime), the free-swing error is at
+least this many times larger: the servo has not yet eaten it away [-]."""
 MAX_DETECTION_PERIODS = 3
 """A strike must be detected within this many control periods after contact [-]."""
 MIN_SWING_ERROR_TICKS = 1.0
@@ -32,7 +38,9 @@ MAX_FT_ERROR_TICKS = 40.0
 
 @pytest.fixture(scope="module")
 def cal_result() -> tuple[calibration.CalibrationConfig, list, dict]:
-    cfg = calibration.CalibrationConfig(speeds=(CAL_SPEED,), trajectories=("down",), hold=0.05)
+    cfg = calibration.CalibrationConfig(
+        speeds=(CAL_SPEED,), trajectories=("down",), angles=(0.0,), hold=0.05
+    )
     rows, traces = calibration.calibrate(cfg)
     return cfg, rows, traces
 
@@ -43,14 +51,14 @@ def test_calibration_separates_free_swing_from_contact(cal_result: tuple) -> Non
     assert row.threshold == pytest.approx(
         spec.STRIKE_THRESHOLD_TICKS[list(spec.STRIKE_THRESHOLD_SPEEDS).index(CAL_SPEED)]
     )
-    # The real outcome of the servo model at 0.3 m/s and the thesis's 50 ms loop: free swing
+    # The real outcome of the servo model at 0.1 m/s and the thesis's 50 ms loop: free swing
     # below Table 6's threshold, the leg pressed into the floor above it, detected promptly.
     assert MIN_SWING_ERROR_TICKS < row.free_max < row.threshold
     assert row.contact_error >= row.threshold
     assert row.separated
     assert 0.0 <= row.latency <= MAX_DETECTION_PERIODS * cfg.ctrl_dt
-    air = traces[(CAL_SPEED, "down", False)]
-    touch = traces[(CAL_SPEED, "down", True)]
+    air = traces[(CAL_SPEED, "down", 0.0, False)]
+    touch = traces[(CAL_SPEED, "down", 0.0, True)]
     assert not air.contact.any() and math.isnan(air.contact_time)
     # The foot meets the floor within one control period of the target passing the contact
     # point (the servo lags the goal by less than that at this speed).
@@ -59,7 +67,7 @@ def test_calibration_separates_free_swing_from_contact(cal_result: tuple) -> Non
 
 def test_calibration_contact_error_grows_with_penetration(cal_result: tuple) -> None:
     _, _, traces = cal_result
-    touch = traces[(CAL_SPEED, "down", True)]
+    touch = traces[(CAL_SPEED, "down", 0.0, True)]
     err = touch.mean_error(calibration.JOINT_SETS["leg"])
     after = touch.time > touch.contact_time
     moving_after = after & touch.moving
@@ -68,15 +76,40 @@ def test_calibration_contact_error_grows_with_penetration(cal_result: tuple) -> 
     assert np.all(np.diff(err[moving_after]) > 0)
 
 
+def test_free_swing_error_depends_on_the_reading_time_and_meets_table6() -> None:
+    """At 0.3 m/s in free air the reading time sets the error Table 6 is compared with.
+
+    The thesis's schedule (WRITE then READ of each servo) reads the error before the servo
+    removes it, at Table 6's level; the runtime's (read 14 ms after the SYNC_WRITE) reads a
+    fraction of it.
+    """
+    speed, threshold = 0.3, 25.0
+    free = {}
+    for loop, period in calibration.LOOPS.items():
+        cfg = calibration.CalibrationConfig(
+            speeds=(speed,),
+            trajectories=("down",),
+            angles=(0.0,),
+            hold=0.0,
+            bus_schedule=loop,
+            ctrl_dt=period,
+        )
+        trace = calibration.simulate_swing(cfg, speed, "down", floor=False)
+        free[loop] = float(np.max(trace.mean_error(calibration.JOINT_SETS["leg"])[trace.moving]))
+    assert free["thesis"] == pytest.approx(threshold, rel=TABLE6_FREE_SWING_TOLERANCE)
+    assert free["thesis"] > READ_TIME_EFFECT * free["runtime"]
+
+
 def test_calibration_command_writes_report_and_plots(tmp_path: Path) -> None:
     rc = calibration.main(
-        ["--out", str(tmp_path), "--speeds", "0.1", "--trajectories", "down", "--periods", "0.05"]
+        ["--out", str(tmp_path), "--speeds", "0.1", "--trajectories", "down", "--loops", "thesis"]
     )
     assert rc == 0
     text = (tmp_path / "report.md").read_text()
-    assert "Table 6" in text and "| 50 | leg | 0.1 | down | 10 |" in text
+    assert "Table 6" in text and "| thesis 50 ms | leg | 0.1 | down | 0 | 10 |" in text
+    assert "| thesis 50 ms | leg | 0.1 | down | 45 | 10 |" in text  # thesis 4.2.1's angles
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
-    assert pngs == ["error_vs_time_50ms_femur_tibia.png", "error_vs_time_50ms_leg.png"]
+    assert pngs == ["error_vs_time_thesis_femur_tibia.png", "error_vs_time_thesis_leg.png"]
     assert not list(tmp_path.glob(".*.tmp")) and not list(tmp_path.glob(".*.png"))
 
 

@@ -198,8 +198,9 @@ def test_segments_follow_the_thesis_geometry(direction_deg):
     np.testing.assert_allclose(kn.body_dkt(q), state.feet, atol=1e-9)
 
 
-def test_a_striking_leg_is_frozen_and_joins_the_support():
-    p = GaitParams(threshold_ticks=20.0)
+@pytest.mark.parametrize("freeze", gait.FREEZE_RULES)
+def test_a_striking_leg_is_frozen_and_joins_the_support(freeze):
+    p = GaitParams(threshold_ticks=20.0, freeze=freeze)
     arrays = gait_np.arrays(p)
     hit_leg, other = 3, 1  # both in the first swinging tripod
 
@@ -218,17 +219,31 @@ def test_a_striking_leg_is_frozen_and_joins_the_support():
     assert strikes.sum() == 1  # only hit_leg, once, and only in segment C
     state, q, info = run[first]
     assert info["segment"][hit_leg] == JOINED and info["segment"][other] == DESCEND
-    # Frozen where it touched: the DKT of the present reading (perfect tracking: last goals).
+    # Frozen where it touched (the DKT of the present reading: with perfect tracking, the last
+    # goals), or, under "commanded", at its target when the strike was detected.
     present_q = spec.ticks_to_rad(spec.rad_to_ticks(np.asarray(run[first - 1][1])))
     measured = kn.leg_dkt(present_q.reshape(6, 4)[hit_leg], hit_leg)
+    commanded = run[first - 1][0].feet[hit_leg]
+    frozen = commanded if freeze == "commanded" else measured
     shift = -p.support_speed() * p.control_period * np.array([1.0, 0.0, 0.0])
-    np.testing.assert_allclose(state.feet[hit_leg], measured + shift, atol=ATOL_GEOM)
+    z_plane = p.footprints()[hit_leg, 2]
+    dz_max = p.restore_speed * p.control_period
+
+    def restored(before):
+        """Where "restore" takes a support foot in one period: back towards the plane."""
+        if freeze != "restore":
+            return before + shift
+        return before + shift + [0.0, 0.0, np.clip(z_plane - before[2], -dz_max, dz_max)]
+
+    np.testing.assert_allclose(state.feet[hit_leg], restored(frozen), atol=ATOL_GEOM)
     # Afterwards it moves with the support legs until the stride ends.
     for (s0, _, _), (s1, _, i1) in zip(run[first:], run[first + 1 :], strict=False):
         if i1["stride_switch"]:
             break
-        np.testing.assert_allclose(s1.feet[hit_leg] - s0.feet[hit_leg], shift, atol=ATOL_GEOM)
-        np.testing.assert_allclose(s1.feet[0] - s0.feet[0], shift, atol=ATOL_GEOM)
+        np.testing.assert_allclose(s1.feet[hit_leg], restored(s0.feet[hit_leg]), atol=ATOL_GEOM)
+        np.testing.assert_allclose(s1.feet[0], restored(s0.feet[0]), atol=ATOL_GEOM)
+    if freeze == "restore":  # the torso comes back to its commanded height
+        assert abs(s1.feet[hit_leg, 2] - z_plane) < abs(frozen[2] - z_plane)
     # Non-adaptive mode never detects.
     p_na = GaitParams(threshold_ticks=20.0, mode="non_adaptive")
     run = _perfect_tracking(
@@ -371,13 +386,16 @@ def test_strikes_are_detected_against_true_contacts(flat_run):
     assert np.nanmean(st.precision) > MIN_PRECISION, st.precision
     assert not params[NON_ADAPTIVE_ENV].adaptive
     assert not r.strike[:, NON_ADAPTIVE_ENV].any()
-    # A leg that struck stays frozen (in z, and moves with the support in xy) until it lifts.
+    # A leg that struck stays with the support until it lifts: its height only returns towards
+    # the nominal support plane (the default freeze rule, "restore"), never past it.
+    dz_max = params[e[0]].restore_speed * r.dt + 1e-6
+    z_plane = params[e[0]].footprints()[0, 2]
     for t, n, leg in np.argwhere(r.strike[:-1])[:20]:
         k = t + 1
         while k < r.segment.shape[0] - 1 and r.segment[k + 1, n, leg] == JOINED:
-            assert r.foot_targets[k + 1, n, leg, 2] == pytest.approx(
-                r.foot_targets[t, n, leg, 2], abs=1e-6
-            )
+            z0, z1 = r.foot_targets[k, n, leg, 2], r.foot_targets[k + 1, n, leg, 2]
+            assert abs(z1 - z0) <= dz_max
+            assert abs(z1 - z_plane) <= abs(z0 - z_plane) + 1e-9
             k += 1
 
 

@@ -214,21 +214,130 @@ def tibia_direction(q: np.ndarray, legs: np.ndarray) -> np.ndarray:
     return f[..., 4, :3, 3] - f[..., 3, :3, 3]
 
 
-def test_ikt_recovers_ordinary_poses_with_tibia_orientation():
-    rng = np.random.default_rng(4)
-    n = 20_000
-    q = rng.uniform(ORDINARY_LO, ORDINARY_HI, (n, 4))
-    legs = rng.integers(0, 6, n)
-    c, o = kn.leg_dkt(q, legs), tibia_direction(q, legs)
-    # Keep poses whose foottip is on the J0 z-positive side with margin (thesis's IKT domain).
-    f0 = kn.leg_frames(q, legs)[:, 0]
-    radial = np.einsum("ni,ni->n", c - f0[:, :3, 3], f0[:, :3, 2])
-    keep = radial > 0.01
-    assert keep.mean() > 0.7, "the ordinary range should mostly lie in the IKT's domain"
+# The branch the thesis's IKT solves, and its singular set, stated in joint space. A margin
+# keeps float rounding at an edge from deciding the test.
+BRANCH_MARGIN = math.radians(1.0)  # [rad] distance kept from every edge below
+STRAIGHT_KNEE = -spec.DH[3].theta  # q3 at which the knee is straight (60.5 deg) [rad]
+TOL_F32_RAD = 1e-3  # radians: float32 IKT(DKT(q)) round trip (measured worst 1.2e-4)
+MIN_RECOVERED = 0.999  # the issue's bound on the share of in-branch poses recovered
+
+
+def box_poses(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Poses uniform over the whole joint-limit box (Table 4), and random legs."""
+    rng = np.random.default_rng(seed)
+    return rng.uniform(spec.JOINT_LOWER, spec.JOINT_UPPER, (n, 4)), rng.integers(0, 6, n)
+
+
+def in_branch(q: np.ndarray) -> np.ndarray:
+    """Poses on the IKT's branch, away from its edges.
+
+    Coxa within +-90 deg (eq. 7 makes the plane normal directionless: n_x >= 0 in J0), the knee
+    bent upwards (eq. 17's upper point: q3 below the straight knee), and Trochanter away from
+    +-90 deg, where the plane normal is vertical and Coxa is undefined (eq. 11).
+    """
+    m = BRANCH_MARGIN
+    return (
+        (np.abs(q[:, 0]) < 0.5 * math.pi - m)
+        & (q[:, 3] < STRAIGHT_KNEE - m)
+        & (np.abs(q[:, 1]) < 0.5 * math.pi - m)
+    )
+
+
+def plane_angle(c: np.ndarray, o: np.ndarray, legs: np.ndarray) -> np.ndarray:
+    """Angle between ``o`` and the line J0-foottip, folded into [0, 90 deg] [rad]."""
+    v = c - kn.j0_origin(legs)
+    cos = np.einsum("ni,ni->n", v, o) / (np.linalg.norm(v, axis=-1) * np.linalg.norm(o, axis=-1))
+    a = np.arccos(np.clip(cos, -1.0, 1.0))
+    return np.minimum(a, math.pi - a)
+
+
+def radially_inside_j0(c: np.ndarray, legs: np.ndarray) -> np.ndarray:
+    """Foottips under the torso: radially inside J0, where the old IKT refused (BEHIND_J0)."""
+    f0 = kn.leg_frames(np.zeros((len(legs), 4)), legs)[:, 0]
+    return np.einsum("ni,ni->n", c - f0[:, :3, 3], f0[:, :3, 2]) < 0.0
+
+
+def in_plane_orientation(q: np.ndarray, legs: np.ndarray) -> np.ndarray:
+    """A direction in the pose's Femur-Tibia plane perpendicular to J0-foottip.
+
+    Far from eq. 6's singular line by construction, so it tests the branch alone.
+    """
+    f = kn.leg_frames(q, legs)
+    v = f[:, 4, :3, 3] - f[:, 0, :3, 3]
+    return np.cross(f[:, 2, :3, 2], v)  # the Femur axis is the plane's normal
+
+
+@pytest.mark.parametrize("impl", ["numpy", "jax_float64", "jax_float32"])
+@pytest.mark.parametrize("orientation", ["tibia", "in_plane"])
+def test_ikt_recovers_every_pose_of_its_branch_over_the_joint_box(impl, orientation):
+    """DKT then IKT gives q back over the whole joint-limit box, under the torso included.
+
+    The stated singular set: ``o`` within ``spec.IKT_MIN_PLANE_ANGLE`` of the line J0-foottip
+    (eq. 6's guard), plus the branch edges of :func:`in_branch`, each with BRANCH_MARGIN.
+    With ``o`` = the Tibia direction (the thesis's ideal foottip orientation) the guard covers
+    about a fifth of the box, because the J0-foottip line often runs close to the Tibia; the
+    in-plane orientation tests the rest of the branch.
+    """
+    n = 100_000 if impl == "numpy" else 20_000
+    q, legs = box_poses(n, seed=11)
+    c = kn.leg_dkt(q, legs)
+    o = tibia_direction(q, legs) if orientation == "tibia" else in_plane_orientation(q, legs)
+    regular = plane_angle(c, o, legs) > spec.IKT_MIN_PLANE_ANGLE + BRANCH_MARGIN
+    domain = in_branch(q) & regular
+    under = radially_inside_j0(c, legs)
+    assert (domain & under).sum() > 0.25 * domain.sum(), "the test must cover under the torso"
+    if impl == "numpy":
+        q_back, status = kn.leg_ikt(c, o, legs)
+        tol = TOL_F64_RAD
+    else:
+        dtype = jnp.float32 if impl == "jax_float32" else jnp.float64
+        ikt = jax.jit(kj.leg_ikt)
+        q_back, status = (np.asarray(a) for a in ikt(c.astype(dtype), o.astype(dtype), legs))
+        tol = TOL_F32_RAD if impl == "jax_float32" else TOL_F64_RAD
+    recovered = (status == IKStatus.OK) & (np.max(np.abs(q_back - q), axis=-1) < tol)
+    assert recovered[domain].mean() >= MIN_RECOVERED, np.bincount(status[domain], minlength=7)
+    assert recovered[domain & under].mean() >= MIN_RECOVERED
+    # Off the branch (Coxa beyond 90 deg, knee bent down) but regular: the IKT still returns
+    # the same foottip in the same plane (the other branch's pose) or says it leaves the limits.
+    other = ~in_branch(q) & regular & (np.abs(q[:, 1]) < 0.5 * math.pi - BRANCH_MARGIN)
+    assert np.all(np.isin(status[other], [IKStatus.OK, IKStatus.JOINT_LIMITS, IKStatus.TOO_FAR]))
+    solved = other & (status == IKStatus.OK)
+    c_back = kn.leg_dkt(q_back[solved].astype(np.float64), legs[solved])
+    np.testing.assert_allclose(c_back, c[solved], atol=TOL_F64_M if tol == TOL_F64_RAD else 1e-4)
+
+
+def test_ikt_refuses_under_the_torso_only_when_asked():
+    """``reach_under=False`` restores thesis 3.2.2's restriction.
+
+    Every in-branch pose with its foottip radially inside J0 is refused with BEHIND_J0, in both
+    twins; the others still solve.
+    """
+    q, legs = box_poses(20_000, seed=12)
+    c, o = kn.leg_dkt(q, legs), in_plane_orientation(q, legs)
+    under = radially_inside_j0(c, legs)
+    clear = in_branch(q)
     for impl in (kn.leg_ikt, kj.leg_ikt):
-        q_back, status = (np.asarray(a) for a in impl(c, o, legs))
-        np.testing.assert_array_equal(status[keep], IKStatus.OK)
-        np.testing.assert_allclose(q_back[keep], q[keep], atol=TOL_F64_RAD)
+        q_back, status = (np.asarray(a) for a in impl(c, o, legs, reach_under=False))
+        assert np.all(status[clear & under] == IKStatus.BEHIND_J0)
+        assert np.all(q_back[clear & under] == 0.0)
+        _, free = (np.asarray(a) for a in impl(c, o, legs))
+        outside = clear & ~under
+        np.testing.assert_array_equal(status[outside], free[outside])
+
+
+def test_issue_example_under_the_torso_edge_is_solved():
+    """The issue's pose under the torso's edge is solved.
+
+    Leg 0 at (-13.5, 43.2, -19.6, -13.2) deg, foottip 24 mm inside J0's radius; it used to come
+    back BEHIND_J0.
+    """
+    q = np.radians([-13.5, 43.2, -19.6, -13.2])
+    c = kn.leg_dkt(q, 0)
+    np.testing.assert_allclose(1e3 * c, [78.3, -28.8, -176.6], atol=0.1)
+    for impl in (kn.leg_ikt, kj.leg_ikt):
+        q_back, status = (np.asarray(a) for a in impl(c, tibia_direction(q, 0), 0))
+        assert int(status) == IKStatus.OK
+        np.testing.assert_allclose(q_back, q, atol=TOL_F64_RAD)
 
 
 @settings(max_examples=100, deadline=None)
@@ -307,7 +416,6 @@ def failure_cases() -> list[tuple[str, np.ndarray, np.ndarray, int, IKStatus]]:
             ),
             ("o along c - J0", j0 + 0.25 * radial, radial, leg, IKStatus.SINGULAR),
             ("target at J0", j0, down, leg, IKStatus.SINGULAR),
-            ("behind J0", j0 - 0.1 * radial + [0, 0, -0.1], down, leg, IKStatus.BEHIND_J0),
             ("out of reach", far + [0, 0, -0.1], down, leg, IKStatus.TOO_FAR),
             ("huge target", 1e30 * radial - [0, 0, 1e29], down, leg, IKStatus.TOO_FAR),
         ]

@@ -297,6 +297,54 @@ def test_without_bulk_read_femurs_are_read_every_cycle() -> None:
     assert rt.summary.holds <= MAX_HOLD_SHARE * loop_cycles
 
 
+def test_thesis_schedule_writes_then_reads_each_servo_femurs_first() -> None:
+    """``bus_schedule="thesis"`` writes then reads each servo, Femurs first.
+
+    Each cycle, for every servo in the schedule's order, a WRITE of its goal and right after a
+    READ of it (thesis 3.2.3, 4.2.1); no SYNC_WRITE, no BULK_READ, goals inside the limits.
+    """
+    cfg = RuntimeConfig(home_ramp_time=0.3, sit_ramp_time=0.5, rate=20.0, bus_schedule="thesis")
+    order = list(cfg.schedule.order)
+    vbus = RecordingBus(backend=KinematicBackend(), seed=0)
+    path = vbus.start()
+    try:
+        with Bus.open(path) as bus:
+            rt = Runtime(bus, SwayController(amplitude=0.1), cfg)
+            rt.startup()
+            settle(vbus)
+            vbus.packets.clear()
+            before = rt.summary.cycles
+            rt.loop(1.0)
+            settle(vbus)
+            packets = list(vbus.packets)
+            loop_cycles = rt.summary.cycles - before
+            rt.shutdown()
+    finally:
+        vbus.stop()
+    assert loop_cycles > 0
+    assert not rt.summary.bulk_read
+    assert not any(pk.code in (p.Instruction.SYNC_WRITE, p.Instruction.BULK_READ) for pk in packets)
+    pairs = [
+        (pk.code, pk.servo_id)
+        for pk in packets
+        if pk.code in (p.Instruction.WRITE, p.Instruction.READ)
+    ]
+    expected = [(code, sid) for sid in order for code in (p.Instruction.WRITE, p.Instruction.READ)]
+    cycles = [pairs[k : k + len(expected)] for k in range(0, len(pairs), len(expected))]
+    complete = [c for c in cycles if len(c) == len(expected)]
+    assert len(complete) >= loop_cycles - 1  # a retried transaction may shift the last one
+    assert sum(c == expected for c in complete) >= (1 - MAX_TIMEOUT_SHARE) * len(complete)
+    assert_goals_inside(packets, rt.config.limits)
+    assert rt.summary.read_failures <= MAX_TIMEOUT_SHARE * loop_cycles * spec.NUM_JOINTS
+
+
+def test_thesis_schedule_needs_its_50_ms_loop() -> None:
+    with pytest.raises(ValueError, match="thesis.*50 Hz"):
+        RuntimeConfig(bus_schedule="thesis")  # 24 servos at 2 ms do not fit in 20 ms
+    with pytest.raises(ValueError, match="bus schedule must be one of"):
+        RuntimeConfig(bus_schedule="fast")
+
+
 def test_dry_run_sends_no_goal_and_no_torque(rig: Any) -> None:
     vbus, bus = rig
     lines: list[str] = []

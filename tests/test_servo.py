@@ -13,25 +13,27 @@ from hantr_rl import spec
 STALL = spec.AX12_STALL_TORQUE
 TICK = spec.AX12_RAD_PER_TICK
 FLOAT32_ATOL = 1e-5  # jax computes in float32 by default; torques are O(1) N m
+BARE = ServoParams(voltage=spec.AX12_VOLTAGE_MAX, punch=0.0)
+"""The law's shape alone: at the datasheet's 12 V, without punch."""
 
 
 def test_saturates_at_stall_torque() -> None:
     errors = np.array([-3.0, -0.5, 0.5, 3.0])  # far beyond margin + slope (about 0.17 rad)
-    tau = servo_torque(errors, 0.0, 0.0)
+    tau = servo_torque(errors, 0.0, 0.0, BARE)
     np.testing.assert_allclose(tau, np.sign(errors) * STALL)
 
 
 def test_dead_band_inside_compliance_margin() -> None:
     inside = DEFAULT_SERVO.compliance_margin * TICK * 0.99
-    np.testing.assert_allclose(servo_torque([inside, -inside], 0.0, 0.0), 0.0)
+    np.testing.assert_allclose(servo_torque([inside, -inside], 0.0, 0.0), 0.0)  # punch too
 
 
 def test_proportional_region_has_compliance_slope_gain() -> None:
     margin = DEFAULT_SERVO.compliance_margin * TICK
     error = margin + 10 * TICK  # 10 ticks into the 32-tick slope
-    tau = servo_torque(error, 0.0, 0.0)
-    assert tau == pytest.approx(DEFAULT_SERVO.kp * 10 * TICK)
-    assert DEFAULT_SERVO.kp == pytest.approx(STALL / (DEFAULT_SERVO.compliance_slope * TICK))
+    tau = servo_torque(error, 0.0, 0.0, BARE)
+    assert tau == pytest.approx(BARE.kp * 10 * TICK)
+    assert BARE.kp == pytest.approx(STALL / (BARE.compliance_slope * TICK))
 
 
 def test_sign_pushes_towards_goal_and_is_odd() -> None:
@@ -48,14 +50,14 @@ def test_sign_pushes_towards_goal_and_is_odd() -> None:
 def test_speed_droop_is_linear_to_zero_at_no_load_speed() -> None:
     full = 1.0  # rad of error: saturated duty
     speeds = np.linspace(0.0, 1.0, 11) * spec.AX12_NO_LOAD_SPEED
-    tau = servo_torque(full, 0.0, speeds)
+    tau = servo_torque(full, 0.0, speeds, BARE)
     np.testing.assert_allclose(tau, STALL * (1.0 - speeds / spec.AX12_NO_LOAD_SPEED), atol=1e-12)
-    assert servo_torque(full, 0.0, spec.AX12_NO_LOAD_SPEED) == pytest.approx(0.0, abs=1e-12)
+    assert servo_torque(full, 0.0, spec.AX12_NO_LOAD_SPEED, BARE) == pytest.approx(0.0, abs=1e-12)
     # Faster than no-load: back-EMF brakes, but never beyond the stall torque.
-    over = servo_torque(full, 0.0, np.array([1.5, 5.0]) * spec.AX12_NO_LOAD_SPEED)
+    over = servo_torque(full, 0.0, np.array([1.5, 5.0]) * spec.AX12_NO_LOAD_SPEED, BARE)
     assert over[0] < 0.0 and over[1] == pytest.approx(-STALL)
     # Driven backwards (moving against the duty), torque stays capped at stall.
-    assert servo_torque(full, 0.0, -spec.AX12_NO_LOAD_SPEED) == pytest.approx(STALL)
+    assert servo_torque(full, 0.0, -spec.AX12_NO_LOAD_SPEED, BARE) == pytest.approx(STALL)
 
 
 def test_back_emf_damps_inside_margin() -> None:
@@ -73,18 +75,55 @@ def test_voltage_scales_stall_torque_and_no_load_speed() -> None:
     )
 
 
+def test_default_is_the_robot_supply_and_factory_punch() -> None:
+    """HAntR's servos: 11.1 V pack (7.5 % under the datasheet's 12 V), Punch register 32."""
+    assert DEFAULT_SERVO.voltage == pytest.approx(11.1)
+    assert DEFAULT_SERVO.punch == pytest.approx(32 / 1023)
+    assert servo_torque(1.0, 0.0, 0.0) == pytest.approx(STALL * 11.1 / 12.0)
+    no_load = spec.AX12_NO_LOAD_SPEED * 11.1 / 12.0
+    assert servo_torque(1.0, 0.0, no_load) == pytest.approx(0.0, abs=1e-12)
+
+
 def test_torque_limit_and_punch() -> None:
-    p = ServoParams(torque_limit=0.5)
+    p = ServoParams(torque_limit=0.5, voltage=12.0)
     assert servo_torque(1.0, 0.0, 0.0, p) == pytest.approx(0.5 * STALL)
-    punch = ServoParams(punch=32 / 1023)
-    just_out = DEFAULT_SERVO.compliance_margin * TICK * 1.001
-    assert servo_torque(just_out, 0.0, 0.0, punch) == pytest.approx(STALL * 32 / 1023, rel=1e-2)
-    assert servo_torque(just_out * 0.99, 0.0, 0.0, punch) == 0.0
+    margin = DEFAULT_SERVO.compliance_margin * TICK
+    ramp = DEFAULT_SERVO.punch_ramp * TICK
+    stall = STALL * DEFAULT_SERVO.voltage_scale
+    punch = DEFAULT_SERVO.punch
+    # Inside the margin nothing; past margin + ramp the full punch on top of the slope.
+    assert servo_torque(margin * 0.999, 0.0, 0.0) == 0.0
+    past = margin + 2 * ramp
+    expected = stall * (punch + 2 * ramp / (DEFAULT_SERVO.compliance_slope * TICK))
+    assert servo_torque(past, 0.0, 0.0) == pytest.approx(expected, rel=1e-9)
+    # Half-way up the ramp, half the punch.
+    half = margin + 0.5 * ramp
+    expected = stall * (0.5 * punch + 0.5 * ramp / (DEFAULT_SERVO.compliance_slope * TICK))
+    assert servo_torque(half, 0.0, 0.0) == pytest.approx(expected, rel=1e-9)
+
+
+def test_punch_keeps_the_law_continuous_with_finite_gradients() -> None:
+    """No jump at the margin, and finite gradients.
+
+    On a 1e-4-tick grid through the margin, neighbouring torques differ by at most the ramp's
+    slope times the step; JAX's gradient is finite and matches it.
+    """
+    margin = DEFAULT_SERVO.compliance_margin * TICK
+    step = 1e-4 * TICK
+    e = margin + step * np.arange(-20_000, 20_000)
+    tau = servo_torque(e, 0.0, 0.0)
+    stall = STALL * DEFAULT_SERVO.voltage_scale
+    max_slope = stall * (DEFAULT_SERVO.punch / (DEFAULT_SERVO.punch_ramp * TICK))
+    max_slope += stall / (DEFAULT_SERVO.compliance_slope * TICK)
+    assert np.max(np.abs(np.diff(tau))) <= max_slope * step * (1 + 1e-9)
+    grad = jax.grad(lambda x: servo_torque(x, 0.0, 0.0, xp=jnp))
+    g = float(grad(jnp.float32(margin + 0.25 * DEFAULT_SERVO.punch_ramp * TICK)))
+    assert np.isfinite(g) and g == pytest.approx(max_slope, rel=1e-3)
 
 
 def test_per_joint_parameter_arrays_broadcast() -> None:
     slopes = np.array([16.0, 32.0, 64.0])
-    p = ServoParams(compliance_slope=slopes)
+    p = ServoParams(compliance_slope=slopes, voltage=12.0, punch=0.0)
     error = DEFAULT_SERVO.compliance_margin * TICK + 4 * TICK
     tau = servo_torque(np.full((2, 3), error), 0.0, 0.0, p)
     assert tau.shape == (2, 3)
@@ -104,12 +143,18 @@ def test_numpy_and_jax_agree_and_jax_transforms() -> None:
     # Gradient in the proportional region is -kp (restoring).
     margin = DEFAULT_SERVO.compliance_margin * TICK
     grad = jax.grad(lambda x: servo_torque(0.0, x, 0.0, xp=jnp))(jnp.float32(-(margin + 5 * TICK)))
-    assert float(grad) == pytest.approx(-DEFAULT_SERVO.kp, rel=1e-4)
+    assert float(grad) == pytest.approx(-DEFAULT_SERVO.kp, rel=1e-4)  # past the punch ramp
 
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("compliance_slope", 0.0), ("compliance_margin", -1.0), ("punch", 1.5), ("voltage", -12.0)],
+    [
+        ("compliance_slope", 0.0),
+        ("compliance_margin", -1.0),
+        ("punch", 1.5),
+        ("punch_ramp", 0.0),
+        ("voltage", -12.0),
+    ],
 )
 def test_bad_parameters_raise(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):

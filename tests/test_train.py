@@ -86,7 +86,10 @@ BRAX_LEARN = [
     "brax.num_minibatches=2",
     "brax.unroll_length=10",
     "brax.entropy_cost=0.0",
-    "brax.learning_rate=0.01",
+    # 0.01 overshot once the servo ran at the pack's voltage with factory punch and the bus
+    # schedule's reading times: the mean per-step reward fell from -0.26 to -0.67 before it
+    # recovered after 25 iterations; at 0.003 it rises steadily to -0.14 in 14 (measured).
+    "brax.learning_rate=0.003",
 ]
 LEARN_MARGIN = 0.03
 """Required rise of the mean per-step reward [reward units]; the random policy's is ~ -0.24."""
@@ -133,12 +136,19 @@ _BRAX_SCRIPT = textwrap.dedent(
 )
 
 
+BRAX_XLA_FLAGS = ["--xla_cpu_use_fusion_emitters=false"]
+"""XLA's older CPU loop emitters for the two-device run: its time is compiling, and they compile
+an MJX step in 21 s instead of 36 s, which then runs 1.5 times slower (a step of 2 environments,
+measured on the 2-core machine). This run's purpose is learning on two devices, not the programs
+``train.py`` compiles; the 64-environment run (tests/test_brax_scale.py) keeps XLA's defaults."""
+
+
 @pytest.fixture(scope="module")
 def brax_two_devices(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("brax") / "run"
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env["XLA_FLAGS"] = " ".join(
+        [env.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=2", *BRAX_XLA_FLAGS]
     ).strip()
     env["JAX_PLATFORMS"] = "cpu"
     proc = subprocess.run(

@@ -17,8 +17,11 @@ One iteration is one Brax training step (``brax.batch_size * brax.num_minibatche
 ``brax.unroll_length``). After every iteration ``checkpoints/params_<k>.pkl`` holds
 ``(normalizer, policy, value)`` parameters. Brax's ``train`` keeps its optimizer moments, key
 and environment states internal, so ``--resume`` here warm-starts from the latest parameters
-(same network and normaliser, continued iteration count, seed ``seed + k``), which is not
-bit-identical to an uninterrupted run; the rsl_rl path resumes exactly.
+(same network and normaliser, continued iteration count, seed ``seed + k`` for the rollouts, the
+same randomised environment models as the first run), which is not bit-identical to an
+uninterrupted run; the rsl_rl path resumes exactly. The models are constants of the compiled
+programs, so keeping them lets a resume load the first run's programs from JAX's persistent
+compilation cache instead of compiling them again.
 
 On XLA:CPU, :class:`envs.wrappers.VmapModelWrapper` steps large batches of environments in
 chunks (a ``lax.scan`` of vmaps): jaxlib 0.10 deadlocks in MJX's batched Cholesky calls once a
@@ -43,7 +46,7 @@ from typing import Any
 
 import jax
 import numpy as np
-from brax.envs.base import Wrapper
+from brax.envs.base import Env, State, Wrapper
 
 from hantr_rl.training.config import TrainConfig
 from hantr_rl.training.run import (
@@ -179,9 +182,38 @@ class _TapWrapper(Wrapper):
         return state
 
 
+class _NoEvalEnv(Env):
+    """The evaluation environment handed to Brax, which never evaluates here (``run_evals=False``).
+
+    ``brax.training.agents.ppo.train`` builds its ``Evaluator`` even without evaluations, and
+    the evaluator compiles and runs its environment's batched ``reset`` at once. With the task
+    itself as that environment this was one more MJX reset program (for ``num_eval_envs``, 128 by
+    default, models and all), never used: 5 to 7 s of tracing and 44 to 65 s of compiling in
+    every ``train`` call with an empty compilation cache (measured on the 2-core CPU). This one's
+    reset returns zeros; ``_wrap_with_tap`` passes it through unwrapped.
+    """
+
+    def reset(self, rng: jax.Array) -> State:
+        zero = jax.numpy.zeros(rng.shape[:-1])
+        return State(None, zero, zero, zero, {}, {})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return state
+
+    observation_size = 1
+    action_size = 1
+    backend = "none"
+
+
+NUM_EVAL_ENVS = 1
+"""``num_eval_envs`` for Brax, whose evaluator (:class:`_NoEvalEnv`) never runs."""
+
+
 def _wrap_with_tap(env: Any, tap: EpisodeTap | None, **kwargs: Any) -> Any:
     from envs.wrappers import wrap_for_brax_training
 
+    if isinstance(env, _NoEvalEnv):
+        return env
     env = wrap_for_brax_training(env, **kwargs)
     return env if tap is None else _TapWrapper(env, tap)
 
@@ -245,6 +277,17 @@ def train(
         if callback is not None:
             callback(it, row)
 
+    # The environments' models are drawn from the run's seed alone, with the key Brax derives from
+    # ``seed`` for its own draw (so a new run draws exactly what Brax would), not from the
+    # resumed run's ``seed + k``: a warm-start resume keeps every environment slot's model, and,
+    # since the models are constants of the compiled reset and training epoch, it compiles the
+    # very programs of the first run, which then come from JAX's persistent cache. Of Brax's
+    # ``rng`` only the number of keys (environments per device) is used.
+    model_key = _brax_env_key(cfg.seed)
+
+    def randomization_fn(sys: Any, rng: jax.Array) -> tuple[Any, Any]:
+        return env.domain_randomize(sys, jax.random.split(model_key, rng.shape[0]))
+
     def policy_params_fn(step: int, make_policy: Any, params: Any) -> None:
         done = start + int(round(step / per_it))
         if step > 0 or start == 0:
@@ -255,11 +298,13 @@ def train(
         num_timesteps=remaining * per_it,
         num_evals=remaining + 1,
         run_evals=False,
+        eval_env=_NoEvalEnv(),  # see _NoEvalEnv
+        num_eval_envs=NUM_EVAL_ENVS,
         log_training_metrics=False,  # see EpisodeTap
         num_envs=cfg.num_envs,
         episode_length=cfg.env.episode_length,
         wrap_env_fn=functools.partial(_wrap_with_tap, tap=tap if b.episode_stats else None),
-        randomization_fn=env.domain_randomize,
+        randomization_fn=randomization_fn,
         learning_rate=b.learning_rate,
         entropy_cost=b.entropy_cost,
         discounting=b.discounting,
@@ -289,6 +334,15 @@ def train(
         bar.close()
         writer.close()
     return make_policy, params
+
+
+def _brax_env_key(seed: int) -> jax.Array:
+    """``key_env`` of ``brax.training.agents.ppo.train`` for ``seed`` (its models' draw key)."""
+    key = jax.random.PRNGKey(seed)
+    _, local_key = jax.random.split(key)
+    local_key = jax.random.fold_in(local_key, jax.process_index())
+    _, key_env, _ = jax.random.split(local_key, 3)
+    return key_env
 
 
 def make_inference(cfg: TrainConfig, obs_size: dict[str, int], action_size: int) -> Any:
