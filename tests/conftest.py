@@ -28,9 +28,10 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 # The files that take longest, slowest first (measured cold on the 2-core machine: Brax
-# training subprocesses and MJX compiles). The workers take files in collection order, so
-# starting these first keeps one long file from running alone at the end; the rest follow in
-# name order.
+# training subprocesses and MJX compiles). Under the suite's ``--dist loadfile``, pytest-xdist
+# (3.5 and later) hands out files by their number of tests, largest first, whatever this order
+# says; ``--no-loadscope-reorder`` would keep it, but starting both Brax files at once made a
+# cold suite slower (1172 s against 838 s, measured), so the order applies to ``-n 0`` runs.
 SLOW_FIRST = (
     "test_train.py",
     "test_brax_scale.py",

@@ -10,8 +10,8 @@ deadlock fails the test instead of hanging the suite. Compiling the reset and th
 epoch is most of its time; the subprocess keeps its compiled programs in JAX's persistent cache
 (``JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/hantr-rl/jax``), so the warm-start resume that
 follows loads them instead of compiling them again (it keeps the first run's environment models,
-which are constants of the programs; the test checks that the resume adds no entry to the
-cache), and so do later runs. That is why the run has ``brax.episode_stats=false``: JAX does
+which are constants of the programs; the test checks that the resume writes no big program to
+the cache), and so do later runs. That is why the run has ``brax.episode_stats=false``: JAX does
 not cache an executable that has host callbacks, and the episode tap is one. Measured on the
 2-core machine with other work on the second core: 291 to 302 s with an empty cache, 82 s with
 a warm one; it was 584 s cold when the resume compiled every program anew and Brax's unused
@@ -62,12 +62,15 @@ OVERRIDES = [
     "export_bundle=false",
     "thresholds.enabled=false",
 ]
+RESUME_BIG_COMPILE_S = 1
+"""A program the resume writes to the persistent cache with a compile time of this many whole
+seconds or more was compiled anew, not loaded: the cache missed [s]."""
 TIMEOUT_S = 900
 """Upper bound for the subprocess [s]: a deadlock fails here instead of hanging the suite."""
 
 _SCRIPT = textwrap.dedent(
     """
-    import json, os, sys
+    import json, sys
     import jax
     from envs import cpu_lapack
     from hantr_rl.training.brax_ppo import make_env
@@ -79,17 +82,22 @@ _SCRIPT = textwrap.dedent(
     train(cfg, run_dir, progress=False, on_iteration=lambda i, m: hist.append([i, m]))
     # Warm-start resume: one more iteration from the latest parameters. Its reset and training
     # epoch are the first run's programs (the same models), so they come from the persistent
-    # compilation cache: a program compiled anew would add an entry to it.
-    cache = os.environ["JAX_COMPILATION_CACHE_DIR"]
-    entries = set(os.listdir(cache))
+    # compilation cache. Recorded: what this process writes to the cache during the resume,
+    # with the whole seconds each took to compile (other test processes share the directory).
+    from jax._src import compilation_cache as cc
+    written, put = [], cc.put_executable_and_time
+    def record(key, module, executable, backend, compile_time):
+        written.append([module, compile_time])
+        return put(key, module, executable, backend, compile_time)
+    cc.put_executable_and_time = record
     resumed = []
     train(resume=run_dir, resume_overrides=[f"iterations={cfg.iterations + 1}"],
           progress=False, on_iteration=lambda i, m: resumed.append(i))
-    new_entries = sorted(set(os.listdir(cache)) - entries)
+    cc.put_executable_and_time = put
     chunk = cpu_lapack.chunk_size(cfg.num_envs, make_env(cfg).sys.nv)
     with open(run_dir + "/test_result.json", "w") as f:
         json.dump({"devices": jax.local_device_count(), "history": hist, "chunk": chunk,
-                   "resumed": resumed, "resume_new_cache_entries": new_entries}, f)
+                   "resumed": resumed, "resume_cache_writes": written}, f)
     """
 )
 
@@ -133,7 +141,11 @@ def test_brax_64_envs_one_device_finishes(tmp_path):
     assert [i for i, _ in result["history"]] == list(range(ITERATIONS))
     assert all(np.isfinite(m["value_loss"]) for _, m in result["history"])
     assert result["resumed"] == [ITERATIONS]  # the resumed run counts on from the checkpoint
-    assert result["resume_new_cache_entries"] == []  # the resume compiled nothing anew
+    # The resume compiled nothing big anew: the reset and the epoch take 40 to 160 s to compile
+    # cold, the programs it may compile again (below JAX's 0.1 s caching threshold in the first
+    # run, just above it now) well under a second.
+    big = [w for w in result["resume_cache_writes"] if w[1] >= RESUME_BIG_COMPILE_S]
+    assert big == [], big
     assert [k for k, _ in checkpoints(run_dir)] == list(range(ITERATIONS + 2))
 
 
