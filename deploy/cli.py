@@ -28,6 +28,7 @@ from hantr_rl import spec
 
 from . import protocol as p
 from .bus import Bus, BusError
+from .priority import raised_priority
 from .runtime import (
     DEFAULT_RATE_HZ,
     Controller,
@@ -231,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     log = CsvLog(args.log) if args.log else None
     runtime = Runtime(bus, controller, config, log=log, out=lambda s: print(s, flush=True))
     try:
-        with stop_on_signals(runtime):
+        with stop_on_signals(runtime), raised_priority():
             summary = runtime.run(args.duration)
     except StartupError as exc:
         print(f"hantr-deploy: start-up failed: {exc}", file=sys.stderr)

@@ -13,7 +13,12 @@ flags, so it is reused only for the identical compilation.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
+
+import pytest
+
+from deploy.priority import raised_priority
 
 
 def _jax_cache_dir() -> Path:
@@ -47,3 +52,21 @@ def pytest_collection_modifyitems(config, items):
     """Order the collected tests: :data:`SLOW_FIRST` files first, each file's tests in order."""
     rank = {name: k for k, name in enumerate(SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps file order
+
+
+@pytest.fixture(autouse=True)
+def _realtime_priority(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Run a ``realtime`` test, and the threads it starts, at the control loop's priority.
+
+    Such a test runs the runtime against a virtual bus or the MuJoCo robot on the wall clock.
+    The other worker's XLA threads starved it on 2 cores: 42 of 85 cycles overran and the
+    watchdog held 21 times, or 44 reads of 220 timed out (two of 363 tests in one fresh-clone
+    run of ba44d4c). At :data:`deploy.priority.CONTROL_NICENESS` it keeps its deadlines against
+    two busy cores, as ``hantr-deploy`` does on the robot. Without the right to raise priority
+    (not root, ``ulimit -e`` 0) it runs as before, and a busy machine can still fail it.
+    """
+    if request.node.get_closest_marker("realtime") is None:
+        yield
+        return
+    with raised_priority():
+        yield

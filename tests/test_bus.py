@@ -27,6 +27,7 @@ from deploy.bus import (
 from deploy.virtual_bus import VirtualBus
 from hantr_rl import spec
 
+pytestmark = pytest.mark.realtime  # on the wall clock: see conftest
 Responder = Callable[[bytes], bytes]
 
 

@@ -70,11 +70,19 @@ def random_q(rng: np.random.Generator, n: int, lo=spec.JOINT_LOWER, hi=spec.JOIN
 
 
 legs_st = st.integers(0, spec.NUM_LEGS - 1)
-q_st = hnp.arrays(
-    np.float64,
-    (4,),
-    elements=st.floats(-math.pi, math.pi, allow_nan=False, allow_infinity=False),
-)
+
+
+def finite(lo: float, hi: float) -> st.SearchStrategy[float]:
+    """Floats in [lo, hi], without subnormals.
+
+    XLA's CPU backend flushes subnormals to zero and numpy does not, so at a singular point (a
+    target at J0, say) a 1e-311 component picks the other branch of an atan2 in one twin only.
+    No sensor or command reaches 1e-308 of a metre or radian; the twins agree on everything else.
+    """
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)
+
+
+q_st = hnp.arrays(np.float64, (4,), elements=finite(-math.pi, math.pi))
 
 
 # --------------------------------------------------------------------------------------------
@@ -103,7 +111,7 @@ def test_frames_match_literal_dh_product(q, leg):
 
 @settings(max_examples=200, deadline=None)
 @given(
-    q=hnp.arrays(np.float64, (16, 4), elements=st.floats(-4.0, 4.0)),
+    q=hnp.arrays(np.float64, (16, 4), elements=finite(-4.0, 4.0)),
     legs=hnp.arrays(np.int64, (16,), elements=legs_st),
 )
 def test_dkt_jax_matches_numpy_float64(q, legs):
@@ -342,8 +350,8 @@ def test_issue_example_under_the_torso_edge_is_solved():
 
 @settings(max_examples=100, deadline=None)
 @given(
-    c=hnp.arrays(np.float64, (32, 3), elements=st.floats(-0.5, 0.5)),
-    o=hnp.arrays(np.float64, (32, 3), elements=st.floats(-1.0, 1.0)),
+    c=hnp.arrays(np.float64, (32, 3), elements=finite(-0.5, 0.5)),
+    o=hnp.arrays(np.float64, (32, 3), elements=finite(-1.0, 1.0)),
     legs=hnp.arrays(np.int64, (32,), elements=legs_st),
 )
 def test_ikt_jax_matches_numpy_and_dkt_of_ikt_is_target(c, o, legs):

@@ -40,6 +40,7 @@ from deploy.safety import SafetyLimits
 from deploy.virtual_bus import FaultConfig, KinematicBackend, VirtualBus
 from hantr_rl import spec
 
+pytestmark = pytest.mark.realtime  # on the wall clock: see conftest
 REPO = Path(__file__).resolve().parents[1]
 FAST = RuntimeConfig(home_ramp_time=0.3, sit_ramp_time=0.5)
 """Short ramps keep the tests quick; the sit ramp is still above the rate limit's minimum."""

@@ -28,6 +28,7 @@ from deploy.virtual_bus import (
 )
 from hantr_rl import spec
 
+pytestmark = pytest.mark.realtime  # on the wall clock: see conftest
 REPO = Path(__file__).resolve().parents[1]
 
 
