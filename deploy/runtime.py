@@ -274,14 +274,7 @@ class FeedbackReader:
                 if not pinned and self.clock() > deadline:
                     break
                 rotated += not pinned
-                try:
-                    payload = self.bus.read(sid, address, _FEEDBACK_LEN)
-                except BusError as exc:
-                    self.failures += 1
-                    log.debug("read of servo %d failed: %s", sid, exc)
-                    continue
-                self._store(sid, payload, self.clock())
-                fresh[self._index[sid]] = True
+                self._read_one(sid, fresh)
             if ids is None and self.rotating:
                 self._rotating_rate += 0.1 * (rotated - self._rotating_rate)
                 cycles = math.ceil(len(self.rotating) / max(self._rotating_rate, 0.5))
@@ -299,18 +292,28 @@ class FeedbackReader:
         fresh = np.zeros(len(self.ids), dtype=bool)
         reg = p.GOAL_POSITION
         for sid in order:
-            if sid not in self._index:
-                continue
-            try:
-                self.bus.write(sid, reg.address, reg.encode(int(goals[sid])))
-                payload = self.bus.read(sid, FEEDBACK_SPAN[0], _FEEDBACK_LEN)
-            except BusError as exc:
-                self.failures += 1
-                log.debug("write then read of servo %d failed: %s", sid, exc)
-                continue
-            self._store(sid, payload, self.clock())
-            fresh[self._index[sid]] = True
+            if sid in self._index:
+                self._read_one(sid, fresh, write=(reg.address, reg.encode(int(goals[sid]))))
         return self._reading(fresh)
+
+    def _read_one(
+        self, sid: int, fresh: np.ndarray, write: tuple[int, bytes] | None = None
+    ) -> None:
+        """READ servo ``sid``'s feedback span into the store and mark it in ``fresh``.
+
+        ``write`` (address, data) goes out to the same servo first. A BusError of either is
+        counted in :attr:`failures` and logged; the servo's last good values stay.
+        """
+        try:
+            if write is not None:
+                self.bus.write(sid, *write)
+            payload = self.bus.read(sid, FEEDBACK_SPAN[0], _FEEDBACK_LEN)
+        except BusError as exc:
+            self.failures += 1
+            log.debug("%s of servo %d failed: %s", "write, read" if write else "read", sid, exc)
+            return
+        self._store(sid, payload, self.clock())
+        fresh[self._index[sid]] = True
 
     def _reading(self, fresh: np.ndarray) -> Reading:
         now = self.clock()

@@ -14,19 +14,13 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
+from support import jax_cache_dir
 
 from deploy.priority import raised_priority
 
-
-def _jax_cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "hantr-rl" / "jax"
-
-
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_jax_cache_dir()))
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(jax_cache_dir()))
 # JAX caches only compilations longer than 1 s by default; the suite's many sub-second ones
 # (kinematics, gait steps) add up as well. Entries of every size are kept.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")

@@ -25,7 +25,6 @@ MJX), and the chunk sizes against jaxlib's split threshold.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -36,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Env, State
+from support import jax_subprocess_env
 
 from envs import cpu_lapack
 from envs.wrappers import VmapModelWrapper
@@ -102,24 +102,10 @@ _SCRIPT = textwrap.dedent(
 )
 
 
-def _cache_dir() -> Path:
-    """``JAX_COMPILATION_CACHE_DIR`` if set (tests/conftest.py sets it), else the user cache."""
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    path = Path(base) / "hantr-rl" / "jax"
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
 def test_brax_64_envs_one_device_finishes(tmp_path):
     run_dir = tmp_path / "run"
-    env = dict(os.environ)
-    env["JAX_PLATFORMS"] = "cpu"
-    env["JAX_COMPILATION_CACHE_DIR"] = str(_cache_dir())
     # One CPU device, whatever the caller forced: the deadlock needs the whole batch on one.
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
-    env["XLA_FLAGS"] = " ".join(flags)
+    env = jax_subprocess_env(devices=1)
     for name in ("PJRT_NPROC", "NPROC"):  # the pool size the deadlock needs: all CPUs
         env.pop(name, None)
     try:

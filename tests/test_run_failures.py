@@ -14,20 +14,14 @@ import shutil
 from pathlib import Path
 
 import pytest
+from support import TINY_RSL
 
 import train as train_cli
 from hantr_rl import export
 from hantr_rl.training import rsl, strikes
 from hantr_rl.training.run import Progress, RunStepError, checkpoints
 
-TINY = [
-    "num_envs=4",
-    "iterations=3",
-    "save_interval=1",
-    "rsl_rl.num_steps_per_env=8",
-    "env.episode_length=12",
-    "thresholds.enabled=false",
-]
+TINY = TINY_RSL
 
 
 def _main(argv: list[str]) -> int:

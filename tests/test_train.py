@@ -15,7 +15,6 @@ suite's persistent JAX compilation cache (``conftest.py``), so later runs skip m
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from support import TINY_RSL, jax_subprocess_env
 
 import train as train_cli
 from hantr_rl.config import ConfigError
@@ -93,15 +93,7 @@ BRAX_LEARN = [
 ]
 LEARN_MARGIN = 0.03
 """Required rise of the mean per-step reward [reward units]; the random policy's is ~ -0.24."""
-TINY = [
-    "num_envs=4",
-    "iterations=3",
-    "save_interval=1",
-    "rsl_rl.num_steps_per_env=8",
-    "env.episode_length=12",
-    "export_bundle=false",
-    "thresholds.enabled=false",
-]
+TINY = [*TINY_RSL, "export_bundle=false"]
 BRAX_PARITY_ATOL = 1e-5
 BRAX_TRAINED_ATOL = 1e-4
 BRAX_TRAINED_RTOL = 1e-6
@@ -146,11 +138,7 @@ measured on the 2-core machine). This run's purpose is learning on two devices, 
 @pytest.fixture(scope="module")
 def brax_two_devices(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("brax") / "run"
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = " ".join(
-        [env.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=2", *BRAX_XLA_FLAGS]
-    ).strip()
-    env["JAX_PLATFORMS"] = "cpu"
+    env = jax_subprocess_env(devices=2, xla_flags=BRAX_XLA_FLAGS)
     proc = subprocess.run(
         [sys.executable, "-c", _BRAX_SCRIPT, str(run_dir), *BRAX_LEARN],
         cwd=REPO,
