@@ -65,7 +65,8 @@ def test_config_validation():
 
 def test_observation_layout_matches_observation(task, mjx_env):
     env, reset, _ = mjx_env
-    state = reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    # N_PARITY environments: the batched reset the parity test compiles too (one compile).
+    state = reset(jax.random.split(jax.random.PRNGKey(0), N_PARITY))
     layout = task.observation_layout()
     assert [s.name for s in layout][:5] == [
         "joint_ticks",
@@ -74,8 +75,9 @@ def test_observation_layout_matches_observation(task, mjx_env):
         "command",
         "gait_phase",
     ]
-    assert state.obs["state"].shape == (2, sum(s.size for s in layout))
-    assert state.obs["privileged_state"].shape == (2, task.observation_size()["privileged_state"])
+    assert state.obs["state"].shape == (N_PARITY, sum(s.size for s in layout))
+    privileged = task.observation_size()["privileged_state"]
+    assert state.obs["privileged_state"].shape == (N_PARITY, privileged)
     assert env.observation_size == {k: (v,) for k, v in task.observation_size().items()}
 
 
@@ -131,7 +133,9 @@ def test_derivative_through_mjx_step(task, mjx_env):
     jvp and jacfwd work as is.
     """
     env, reset, _ = mjx_env
-    state = jax.tree.map(lambda x: x[0], reset(jax.random.split(jax.random.PRNGKey(2), 1)))
+    # One environment of the N_PARITY batch: the batched reset is compiled once for the file.
+    keys = jax.random.split(jax.random.PRNGKey(2), N_PARITY)
+    state = jax.tree.map(lambda x: x[0], reset(keys))
 
     def joints_after(action):
         return env.step(state, action).pipeline_state.qpos[jnp.asarray(task.idx.qpos_adr)]

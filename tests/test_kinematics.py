@@ -84,6 +84,12 @@ def finite(lo: float, hi: float) -> st.SearchStrategy[float]:
 
 q_st = hnp.arrays(np.float64, (4,), elements=finite(-math.pi, math.pi))
 
+# The JAX twins, compiled once for the property tests' hundreds of examples of one shape (op by
+# op, each example took tens of milliseconds of dispatch).
+JIT_DKT = jax.jit(kj.leg_dkt)
+JIT_FRAMES = jax.jit(kj.leg_frames)
+JIT_IKT = jax.jit(kj.leg_ikt)
+
 
 # --------------------------------------------------------------------------------------------
 # Direct kinematics
@@ -116,10 +122,10 @@ def test_frames_match_literal_dh_product(q, leg):
 )
 def test_dkt_jax_matches_numpy_float64(q, legs):
     np.testing.assert_allclose(
-        np.asarray(kj.leg_dkt(q, legs)), kn.leg_dkt(q, legs), atol=TOL_F64_M, rtol=0
+        np.asarray(JIT_DKT(q, legs)), kn.leg_dkt(q, legs), atol=TOL_F64_M, rtol=0
     )
     np.testing.assert_allclose(
-        np.asarray(kj.leg_frames(q, legs)), kn.leg_frames(q, legs), atol=TOL_F64_M, rtol=0
+        np.asarray(JIT_FRAMES(q, legs)), kn.leg_frames(q, legs), atol=TOL_F64_M, rtol=0
     )
 
 
@@ -356,7 +362,7 @@ def test_issue_example_under_the_torso_edge_is_solved():
 )
 def test_ikt_jax_matches_numpy_and_dkt_of_ikt_is_target(c, o, legs):
     qn, sn = kn.leg_ikt(c, o, legs)
-    qj, sj = (np.asarray(a) for a in kj.leg_ikt(c, o, legs))
+    qj, sj = (np.asarray(a) for a in JIT_IKT(c, o, legs))
     np.testing.assert_array_equal(sj, sn)
     np.testing.assert_allclose(qj, qn, atol=TOL_F64_RAD)
     solved = (sn == IKStatus.OK) | (sn == IKStatus.JOINT_LIMITS)
