@@ -86,7 +86,7 @@ class MujocoBackend(vb.ServoBackend):
         q = self.data.qpos[self.idx.qpos_adr].copy()
         self._target = q.copy()  # the goal written on the bus [rad]
         self._goal = q.copy()  # the servo's internal goal, slewed at the moving speed [rad]
-        self._speed = np.full(spec.NUM_JOINTS, spec.AX12_NO_LOAD_SPEED)
+        self._speed = np.full(spec.NUM_JOINTS, math.inf)  # Moving Speed 0: no speed control
         self._torque_on = np.zeros(spec.NUM_JOINTS, dtype=bool)
         self._tau = np.zeros(spec.NUM_JOINTS)
         self._temp = np.full(spec.NUM_JOINTS, float(ambient))
@@ -137,9 +137,17 @@ class MujocoBackend(vb.ServoBackend):
         )
 
     def set_goal(self, index: int, position: float, speed: float) -> None:
-        """Goal [rad] at up to ``speed`` [rad/s], as written to Goal Position / Moving Speed."""
+        """Goal [rad] at up to ``speed`` [rad/s], as written to Goal Position / Moving Speed.
+
+        A ``speed`` at or above the no-load speed is no speed control: Moving Speed 0, the
+        factory value the runtime keeps ("0 means no speed control", ``spec.AX12_SPEED_UNIT``),
+        which the virtual bus passes on as the no-load speed. The torque law then acts on the
+        new goal at once, as in the simulator (:mod:`envs.servo`); slewing it at the no-load
+        speed made the regulating errors of a leg swinging at 3.9 rad/s 9 to 13 % larger than
+        the simulator's (``tests/test_sim_vs_runtime.py``).
+        """
         self._target[index] = position
-        self._speed[index] = speed
+        self._speed[index] = speed if speed < spec.AX12_NO_LOAD_SPEED else math.inf
 
     def goal(self, index: int) -> float:
         """The goal written on the bus [rad]."""

@@ -26,17 +26,6 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(jax_cache_dir()))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-SUITE_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
-"""XLA flags of every test process (subprocesses inherit them), unless ``XLA_FLAGS`` already
-sets them. XLA's older CPU loop emitters compile an MJX step in 21 s instead of 36 s; the
-program then runs 1.5 times slower (a step of 2 environments, measured on the 2-core machine).
-The suite compiles far more than it runs, so it takes them; ``train.py`` keeps XLA's defaults,
-which pay off over a training run. Results agree within the tests' tolerances either way."""
-_flags = os.environ.get("XLA_FLAGS", "")
-os.environ["XLA_FLAGS"] = " ".join(
-    [_flags, *(f for f in SUITE_XLA_FLAGS if f.split("=")[0] not in _flags)]
-).strip()
-
 # The files that take longest, slowest first (measured cold on the 2-core machine: Brax
 # training subprocesses and MJX compiles). Under the suite's ``--dist loadfile``, pytest-xdist
 # (3.5 and later) hands out files by their number of tests, largest first, whatever this order

@@ -7,6 +7,7 @@ Imported as ``support`` (pytest puts ``tests/`` on ``sys.path``); it imports not
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 TINY_RSL = [
@@ -33,11 +34,11 @@ def jax_cache_dir() -> Path:
     return Path(base) / "hantr-rl" / "jax"
 
 
-def jax_subprocess_env(devices: int) -> dict[str, str]:
+def jax_subprocess_env(devices: int, xla_flags: Sequence[str] = ()) -> dict[str, str]:
     """This process's environment for a JAX subprocess on ``devices`` CPU devices.
 
-    The CPU platform, the suite's compilation cache, and this process's XLA flags (the suite's,
-    tests/conftest.py) with ``devices`` as the host device count instead of any other.
+    The CPU platform, the suite's compilation cache, the caller's XLA flags without any device
+    count, then ``devices`` (a host device count above one) and ``xla_flags``.
     """
     env = dict(os.environ)
     env["JAX_PLATFORMS"] = "cpu"
@@ -47,5 +48,5 @@ def jax_subprocess_env(devices: int) -> dict[str, str]:
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
     if devices > 1:
         flags.append(f"--xla_force_host_platform_device_count={devices}")
-    env["XLA_FLAGS"] = " ".join(flags)
+    env["XLA_FLAGS"] = " ".join([*flags, *xla_flags])
     return env

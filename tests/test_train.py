@@ -128,10 +128,17 @@ _BRAX_SCRIPT = textwrap.dedent(
 )
 
 
+BRAX_XLA_FLAGS = ["--xla_cpu_use_fusion_emitters=false"]
+"""XLA's older CPU loop emitters for the two-device run: its time is compiling, and they compile
+an MJX step in 21 s instead of 36 s, which then runs 1.5 times slower (a step of 2 environments,
+measured on the 2-core machine). This run's purpose is learning on two devices, not the programs
+``train.py`` compiles; the 64-environment run (tests/test_brax_scale.py) keeps XLA's defaults."""
+
+
 @pytest.fixture(scope="module")
 def brax_two_devices(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("brax") / "run"
-    env = jax_subprocess_env(devices=2)  # with the suite's XLA flags (tests/conftest.py)
+    env = jax_subprocess_env(devices=2, xla_flags=BRAX_XLA_FLAGS)
     proc = subprocess.run(
         [sys.executable, "-c", _BRAX_SCRIPT, str(run_dir), *BRAX_LEARN],
         cwd=REPO,
