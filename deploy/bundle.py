@@ -189,6 +189,12 @@ class Bundle:
         name = self.contract.threshold_model
         return None if name is None else self.path / name
 
+    @property
+    def detector_file(self) -> Path | None:
+        """The learned strike detector's file, if the run fitted one."""
+        name = self.contract.strike_detector
+        return None if name is None else self.path / name
+
 
 def load_bundle(path: str | Path, *, backend: str = "auto") -> Bundle:
     """Read and validate a bundle directory.
@@ -228,11 +234,15 @@ def load_bundle(path: str | Path, *, backend: str = "auto") -> Bundle:
         if not npz or not (root / npz).is_file():
             raise BundleError(f"{root}: the numpy policy {npz!r} named in contract.json is missing")
         policy = NumpyPolicy(root / npz)
-    if contract.threshold_model and not (root / contract.threshold_model).is_file():
-        raise BundleError(
-            f"{root}: the threshold model {contract.threshold_model!r} named in contract.json is"
-            " missing; export the bundle again"
-        )
+    for what, name in (
+        ("threshold model", contract.threshold_model),
+        ("strike detector", contract.strike_detector),
+    ):
+        if name and not (root / name).is_file():
+            raise BundleError(
+                f"{root}: the {what} {name!r} named in contract.json is missing; export the "
+                "bundle again"
+            )
     probe = policy(np.zeros(contract.observation_size, dtype=np.float32))
     if np.shape(probe) != (contract.action_size,):
         raise BundleError(

@@ -26,6 +26,7 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,17 +65,55 @@ def threshold_file(path: Path) -> Path:
     Raises:
         BundleError: a bundle without a threshold model.
     """
+    return _bundle_file(path, "threshold_file", "learned thresholds", "threshold_model.npz")
+
+
+def detector_file(path: Path) -> Path:
+    """``--detector``: the detector file itself, or the one a bundle directory names.
+
+    Raises:
+        BundleError: a bundle without a strike detector.
+    """
+    return _bundle_file(path, "detector_file", "strike detector", "strike_detector.npz")
+
+
+def _bundle_file(path: Path, attr: str, what: str, example: str) -> Path:
     from .bundle import BundleError, load_bundle
 
     if not path.is_dir():
         return path
-    found = load_bundle(path, backend="numpy").threshold_file
+    found = getattr(load_bundle(path, backend="numpy"), attr)
     if found is None:
         raise BundleError(
-            f"{path}: this bundle has no learned thresholds; train with thresholds.enabled=true "
-            "or pass a threshold_model.npz"
+            f"{path}: this bundle has no {what}; train with thresholds.enabled=true "
+            f"or pass a {example}"
         )
     return found
+
+
+def load_detector(path: Path, bus_schedule: str, period: float) -> Any:
+    """The strike detector of ``--detector``, checked against the loop it will run on.
+
+    Raises:
+        BundleError: it was fitted on another bus schedule or control period, or the file is
+            not a detector this code reads.
+    """
+    from hantr_rl.strike_detector import StrikeDetector
+
+    from .bundle import BundleError
+
+    file = detector_file(path)
+    try:
+        det = StrikeDetector.load(file)
+    except ValueError as exc:
+        raise BundleError(str(exc)) from None
+    if det.bus_schedule != bus_schedule or abs(det.control_period - period) > 1e-9:
+        raise BundleError(
+            f"{file}: the detector was fitted on the {det.bus_schedule!r} bus schedule at "
+            f"{1.0 / det.control_period:g} Hz; this run reads the {bus_schedule!r} schedule at "
+            f"{1.0 / period:g} Hz: match --bus-schedule and --rate, or refit the detector"
+        )
+    return det
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -117,6 +156,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="tripod gait: learned strike thresholds instead of the fixed ones made for the loop"
         " (Table 6 on the thesis's, spec.STRIKE_THRESHOLD_TABLES): a threshold_model.npz,"
         " or a bundle directory whose run fitted them",
+    )
+    ap.add_argument(
+        "--detector",
+        type=Path,
+        help="a learned strike detector decides the gait's strikes instead of its threshold"
+        " (hantr_rl.strike_detector), for --gait tripod or a residual --policy (whose policy"
+        " was trained with the thresholds): a strike_detector.npz, or a bundle directory whose"
+        " run fitted one",
     )
     ap.add_argument("--no-bulk-read", action="store_true", help="never use BULK_READ")
     ap.add_argument(
@@ -163,7 +210,7 @@ def _controller(
         BundleError: among others, a policy that observes the IMU and no ``imu``.
     """
     if args.policy is not None:
-        from .bundle import load_bundle
+        from .bundle import BundleError, load_bundle
         from .controllers import PolicyController
 
         bundle = load_bundle(args.policy, backend=args.backend)
@@ -182,7 +229,15 @@ def _controller(
                 " read: drop --bus-schedule or re-export"
             )
         args.bus_schedule = trained_name
-        return PolicyController(bundle, imu), 1.0 / period
+        detector = None
+        if args.detector is not None:
+            if bundle.contract.action_mode != "residual":
+                raise BundleError(
+                    f"--detector decides the strikes of a residual policy's gait; this policy's"
+                    f" action mode is {bundle.contract.action_mode!r}: drop --detector"
+                )
+            detector = load_detector(args.detector, trained_name, period)
+        return PolicyController(bundle, imu, detector), 1.0 / period
     rate = DEFAULT_RATE_HZ if rate is None else rate
     if args.gait == "tripod":
         from hantr_rl import gait_np
@@ -193,12 +248,20 @@ def _controller(
             control_period=1.0 / rate,
             strike_table=args.bus_schedule or "runtime",
         )
-        model = None
+        model = detector = None
+        if args.thresholds is not None and args.detector is not None:
+            raise SystemExit("hantr-deploy: give --thresholds or --detector, not both")
         if args.thresholds is not None:
             from hantr_rl.thresholds import ThresholdModel
 
             model = ThresholdModel.load(threshold_file(args.thresholds))
-        return TripodGaitController(params, model), rate
+        if args.detector is not None:
+            detector = load_detector(args.detector, args.bus_schedule or "runtime", 1.0 / rate)
+        return TripodGaitController(params, model, detector), rate
+    if args.sysid:
+        from .sysid import SysidController
+
+        return SysidController(limits=SafetyLimits()), rate
     pose = sit_pose() if args.pose == "sit" else home_pose()
     return HoldPose(pose, name=f"pose_{args.pose}"), rate
 

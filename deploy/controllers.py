@@ -183,18 +183,28 @@ class TripodGaitController:
             e.g. loaded from ``threshold_model.npz``) evaluated every cycle from the readings;
             ``None`` for the fixed thresholds of ``params.strike_table`` (Table 6, or the table
             made for the runtime's loop).
+        detector: a learned strike detector (a ``hantr_rl.strike_detector.StrikeDetector``,
+            e.g. loaded from ``strike_detector.npz``) that decides the strikes instead of any
+            threshold; ``None`` for none.
     """
 
     name = "tripod"
 
-    def __init__(self, params: Any = None, threshold_model: Any = None) -> None:
+    def __init__(
+        self, params: Any = None, threshold_model: Any = None, detector: Any = None
+    ) -> None:
         from hantr_rl import gait_np  # Imported here: the runtime also runs without the gait.
+        from hantr_rl.strike_detector import DetectorRunner
+
+        if threshold_model is not None and detector is not None:
+            raise ValueError("give a threshold model or a strike detector, not both")
 
         self._gait = gait_np
         self.params = params if params is not None else gait_np.GaitParams()
         self._arrays = gait_np.arrays(self.params)
         self._state = gait_np.init_state(self._arrays)
         self.threshold_model = threshold_model
+        self._detector = None if detector is None else DetectorRunner(detector)
         self._previous: np.ndarray | None = None
         self.last_info: dict[str, Any] = {}
 
@@ -207,6 +217,8 @@ class TripodGaitController:
         """Start the first stride from the nominal footprints."""
         self._state = self._gait.init_state(self._arrays)
         self._previous = None
+        if self._detector is not None:
+            self._detector.reset()
 
     def _thresholds(self, present_ticks: np.ndarray, period: float) -> np.ndarray | None:
         if self.threshold_model is None:
@@ -228,8 +240,16 @@ class TripodGaitController:
         """One gait period from the present and last goal ticks."""
         present = inp.reading.present_ticks
         thr = self._thresholds(present, inp.period)
+        fired = None
+        if self._detector is not None:
+            fired = self._detector.step(
+                present,
+                inp.goal_ticks,
+                self.params.foottip_speed,
+                self._gait.target_heights(self._arrays, self._state),
+            )
         self._state, q_goal, self.last_info = self._gait.step(
-            self._arrays, self._state, present, inp.goal_ticks, thr
+            self._arrays, self._state, present, inp.goal_ticks, thr, fired
         )
         return np.asarray(q_goal, dtype=float)
 
@@ -326,11 +346,14 @@ class PolicyController:
     Args:
         bundle: the loaded bundle.
         imu: IMU source for policies that observe it.
+        detector: a learned strike detector (``hantr_rl.strike_detector.StrikeDetector``) that
+            decides the strikes of a residual policy's gait instead of its threshold table;
+            ``None`` keeps the contract's gait as trained.
     """
 
     name = "policy"
 
-    def __init__(self, bundle: Bundle, imu: ImuSource | None = None) -> None:
+    def __init__(self, bundle: Bundle, imu: ImuSource | None = None, detector: Any = None) -> None:
         self.bundle = bundle
         c = bundle.contract
         self.contract = c
@@ -349,6 +372,17 @@ class PolicyController:
             self._table6 = gait_np.follows_table6(c.gait)
             self.gait_state = gait_np.init_state(self._gait_base)
             self.gait_goal = np.asarray(self.gait_state.q_goal, dtype=float)
+            self._walking: tuple[tuple[float, float], Any] | None = None  # see _gait_arrays
+        elif detector is not None:
+            raise ValueError(
+                f"a strike detector needs a residual policy's gait; this bundle's action mode is "
+                f"{c.action_mode!r}"
+            )
+        self._detector = None
+        if detector is not None:
+            from hantr_rl.strike_detector import DetectorRunner
+
+            self._detector = DetectorRunner(detector)
 
     @property
     def home(self) -> np.ndarray:
@@ -365,6 +399,8 @@ class PolicyController:
         )
         if self._gait is not None:  # the first stride starts from the nominal footprints
             self.gait_state = self._gait.init_state(self._gait_base)
+        if self._detector is not None:
+            self._detector.reset()
 
     def observe(self, inp: ControlInput) -> np.ndarray:
         """The observation for this cycle (N,); a residual policy's gait runs its period here.
@@ -374,11 +410,17 @@ class PolicyController:
         """
         gait = None
         if self._gait is not None:
-            arrays = self._gait.command_arrays(
-                self._gait_base, np.asarray(inp.command, dtype=float)[:2], self._table6
-            )
+            arrays = self._gait_arrays(np.asarray(inp.command, dtype=float)[:2])
+            fired = None
+            if self._detector is not None:
+                fired = self._detector.step(
+                    inp.reading.present_ticks,
+                    inp.goal_ticks,
+                    arrays.foottip_speed,
+                    self._gait.target_heights(arrays, self.gait_state),
+                )
             self.gait_state, q_goal, _ = self._gait.step(
-                arrays, self.gait_state, inp.reading.present_ticks, inp.goal_ticks
+                arrays, self.gait_state, inp.reading.present_ticks, inp.goal_ticks, None, fired
             )
             self.gait_goal = np.asarray(q_goal, dtype=float)
             seg = self.gait_state.segment
@@ -389,6 +431,18 @@ class PolicyController:
         return self.observations.build(
             inp.reading.present_ticks, inp.goal_ticks, self.last_action, inp.command, gait
         )
+
+    def _gait_arrays(self, command_xy: np.ndarray) -> Any:
+        """The gait set to walk at ``command_xy`` (vx, vy) [m/s]: ``gait_np.command_arrays``.
+
+        A pure function of the command, which rarely changes: kept until the command does (a
+        tenth of the gait's period otherwise).
+        """
+        key = (float(command_xy[0]), float(command_xy[1]))
+        if self._walking is None or self._walking[0] != key:
+            arrays = self._gait.command_arrays(self._gait_base, command_xy, self._table6)
+            self._walking = (key, arrays)
+        return self._walking[1]
 
     def goal_from_action(self, action: np.ndarray) -> np.ndarray:
         """Joint goals (24,) [rad] of an action, decoded by the contract as in the simulator.

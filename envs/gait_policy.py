@@ -31,6 +31,7 @@ from hantr_rl import contract as sim2real
 from hantr_rl import gait, gait_np, spec, thresholds
 from hantr_rl.contract import layout_slices
 from hantr_rl.gait import GaitParams, GaitState
+from hantr_rl.strike_detector import DetectorRunner
 
 _CTRL_DT_TOL = 1e-9  # [s] the gait's control period must equal the environment's
 _ORACLE_ERROR_TICKS = 1e7  # far above any threshold: the contact oracle's forced strike
@@ -107,17 +108,19 @@ class GaitPolicy:
         obs_state: jax.Array,
         extra_error_ticks: jax.Array | None = None,
         threshold_ticks: jax.Array | None = None,
+        detected: jax.Array | None = None,
     ) -> tuple[jax.Array, GaitState, dict[str, jax.Array]]:
         """One environment: ``obs["state"]`` (D,) and gait state -> action (24,) [rad].
 
         ``extra_error_ticks`` (24,) is added to the goal ticks the gait sees (default none):
         :func:`rollout`'s contact oracle uses it to force strikes. ``threshold_ticks`` (6,)
-        replaces the fixed strike threshold for this period (default: the params').
+        replaces the fixed strike threshold for this period (default: the params');
+        ``detected`` (6,) bool, a learned detector's decisions, replaces the threshold test.
         """
         present, goal = self.decode_ticks(obs_state)
         if extra_error_ticks is not None:
             goal = goal + extra_error_ticks
-        state, q_goal, info = gait.step(arrays, state, present, goal, threshold_ticks)
+        state, q_goal, info = gait.step(arrays, state, present, goal, threshold_ticks, detected)
         return q_goal, state, info
 
     def init_state(self) -> GaitState:
@@ -140,11 +143,13 @@ class GaitPolicy:
         state: GaitState,
         extra_error_ticks: Any = None,
         threshold_ticks: Any = None,
+        detected: Any = None,
     ) -> tuple[np.ndarray, GaitState, dict[str, np.ndarray]]:
         """Batched step: observations (N, D) -> numpy actions (N, 24) [rad], states, info.
 
         ``extra_error_ticks`` (N, 24), optional, is added to the goal ticks the gait sees;
-        ``threshold_ticks`` (N, 6), optional, replaces the fixed strike thresholds.
+        ``threshold_ticks`` (N, 6), optional, replaces the fixed strike thresholds;
+        ``detected`` (N, 6) bool, optional, a learned detector's decisions, the threshold test.
         """
         if extra_error_ticks is None:
             extra_error_ticks = np.zeros((self.num_envs, spec.NUM_JOINTS), np.float32)
@@ -152,13 +157,17 @@ class GaitPolicy:
             threshold_ticks = np.repeat(
                 np.asarray(self.arrays.threshold_ticks)[:, None], spec.NUM_LEGS, axis=1
             )
-        action, state, info = self.act_fn(
+        args = (
             self.arrays,
             state,
             jnp.asarray(obs_state),
             jnp.asarray(extra_error_ticks),
             jnp.asarray(threshold_ticks, dtype=self.arrays.threshold_ticks.dtype),
         )
+        if detected is None:
+            action, state, info = self.act_fn(*args)
+        else:
+            action, state, info = self.act_fn(*args, jnp.asarray(detected, bool))
         return np.asarray(action, np.float32), state, jax.tree.map(np.asarray, info)
 
 
@@ -288,6 +297,7 @@ def rollout(
     keys: jax.Array | None = None,
     oracle_delay: int | None = None,
     threshold_model: Any = None,
+    detector: Any = None,
 ) -> GaitRollout:
     """Run the gait on every environment of a CPU batch for ``steps`` control periods.
 
@@ -304,7 +314,10 @@ def rollout(
     With ``threshold_model`` (a :class:`hantr_rl.thresholds.ThresholdModel`) the strike
     thresholds of every period come from the model, evaluated in numpy on what the robot has
     (the readings, the previous readings, the commanded foottip speed and the gait's targets),
-    as the runtime would; otherwise each ``GaitParams``' fixed threshold applies.
+    as the runtime would; otherwise each ``GaitParams``' fixed threshold applies. With
+    ``detector`` (a :class:`hantr_rl.strike_detector.StrikeDetector`) a
+    :class:`hantr_rl.strike_detector.DetectorRunner` over the batch decides the strikes, the
+    runtime's code on the same readings.
 
     Args:
         env: a :class:`envs.batch_env.BatchLocomotion` whose task has
@@ -316,6 +329,7 @@ def rollout(
         keys: optional PRNG keys for the reset.
         oracle_delay: force strikes this many periods after true contact (``None``: never).
         threshold_model: adaptive strike thresholds (``None``: the fixed ones).
+        detector: a learned strike detector (``None``: thresholds decide).
 
     Returns:
         A :class:`GaitRollout` of ``(T, N, ...)`` arrays: torso position, yaw and height, true
@@ -324,7 +338,10 @@ def rollout(
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
+    if threshold_model is not None and detector is not None:
+        raise ValueError("give a threshold_model or a detector, not both")
     policy = GaitPolicy(env.task, params, env.num_envs)
+    runner = None if detector is None else DetectorRunner(detector, (env.num_envs,))
     qpos_view = env.batch.bind("qpos")  # live view of the simulator's state, (N, nq)
     obs = env.reset(keys)
     state = policy.init_state()
@@ -345,7 +362,7 @@ def rollout(
             force = in_contact > oracle_delay
             extra = np.repeat(force * _ORACLE_ERROR_TICKS, spec.JOINTS_PER_LEG, axis=1)
         thr = None
-        present, _ = policy.decode_ticks(np.asarray(obs["state"], np.float64), np)
+        present, goal = policy.decode_ticks(np.asarray(obs["state"], np.float64), np)
         if threshold_model is not None:
             feats = thresholds.leg_features(
                 speeds,
@@ -355,7 +372,11 @@ def rollout(
                 np.asarray(gait.target_heights(policy.arrays, state)),
             )
             thr = threshold_model.threshold(feats)
-        action, state, info = policy.act(obs["state"], state, extra, thr)
+        fired = None
+        if runner is not None:
+            heights = np.asarray(gait.target_heights(policy.arrays, state))
+            fired = runner.step(present, goal, speeds, heights)
+        action, state, info = policy.act(obs["state"], state, extra, thr, fired)
         rec = _record(policy, obs, qpos, info, action)
         res = env.step(action)
         rec["done"] = np.asarray(res.done) > 0
@@ -365,6 +386,8 @@ def rollout(
         previous, fresh = present, rec["done"]  # a reset episode has no previous reading
         if rec["done"].any():
             state = policy.reset_where(state, rec["done"])
+            if runner is not None:
+                runner.reset(rec["done"])
     return _finish(policy, records, env.task.config.ctrl_dt)
 
 

@@ -151,12 +151,18 @@ class GaitController(Controller):
         name: a :data:`GAIT_MODES` name.
         threshold_model: adaptive strike thresholds (:class:`hantr_rl.thresholds.ThresholdModel`)
             instead of Table 6's, evaluated in numpy each period as the runtime would.
+        detector: a learned strike detector (:class:`hantr_rl.strike_detector.StrikeDetector`)
+            that decides the strikes instead, through the runtime's
+            :class:`hantr_rl.strike_detector.DetectorRunner`.
     """
 
-    def __init__(self, name: str, threshold_model: Any = None) -> None:
+    def __init__(self, name: str, threshold_model: Any = None, detector: Any = None) -> None:
         self.name = name
-        self.mode = GAIT_MODES["tripod" if threshold_model is not None else name]
+        learned = threshold_model is not None or detector is not None
+        self.mode = GAIT_MODES["tripod" if learned else name]
         self.threshold_model = threshold_model
+        self.detector = detector
+        self.runner: Any = None
         self.policy: GaitPolicy | None = None
         self.state: Any = None
         self.previous: np.ndarray | None = None
@@ -170,8 +176,8 @@ class GaitController(Controller):
         return dataclasses.replace(cfg, bus_schedule=loop, ctrl_dt=LOOP_PERIODS[loop])
 
     def _params(self, cfg: LocomotionConfig, speed: float) -> GaitParams:
-        name = "tripod" if self.threshold_model is not None else self.name
-        return gait_params(name, speed, cfg.ctrl_dt, cfg.bus_schedule)
+        learned = self.threshold_model is not None or self.detector is not None
+        return gait_params("tripod" if learned else self.name, speed, cfg.ctrl_dt, cfg.bus_schedule)
 
     def cannot_walk(self, base: LocomotionConfig, speed: float) -> str | None:
         """The gait's own check: e.g. one period's step must stay below its lift."""
@@ -192,6 +198,10 @@ class GaitController(Controller):
         self.dt = dt
         self.previous = None
         self.fresh = np.ones(env.num_envs, bool)
+        if self.detector is not None:
+            from hantr_rl.strike_detector import DetectorRunner
+
+            self.runner = DetectorRunner(self.detector, (env.num_envs,))
 
     def _thresholds(self, obs_state: np.ndarray) -> np.ndarray | None:
         """Per-leg thresholds of the model (N, 6) [ticks], or ``None`` for Table 6."""
@@ -215,7 +225,12 @@ class GaitController(Controller):
     def act(self, obs: dict[str, np.ndarray]) -> StepOut:
         """One gait step for every environment."""
         thr = self._thresholds(obs["state"])
-        action, self.state, info = self.policy.act(obs["state"], self.state, None, thr)
+        fired = None
+        if self.runner is not None:
+            present, goal = self.policy.decode_ticks(np.asarray(obs["state"], np.float64), np)
+            heights = np.asarray(gait.target_heights(self.policy.arrays, self.state))
+            fired = self.runner.step(present, goal, self.foottip_speeds, heights)
+        action, self.state, info = self.policy.act(obs["state"], self.state, None, thr, fired)
         if self.mode != "adaptive":  # no detector: its strike metrics are n/a, not zeros
             return StepOut(action)
         return StepOut(action, info["strike"].astype(bool), info["swinging"].astype(bool))
@@ -224,6 +239,8 @@ class GaitController(Controller):
         """Restart the gait of reset environments."""
         self.state = self.policy.reset_where(self.state, done)
         self.fresh = self.fresh | done
+        if self.runner is not None:
+            self.runner.reset(done)
 
 
 class LearnedController(Controller):
@@ -643,6 +660,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="learned strike thresholds (threshold_model.npz of experiments.thresholds): adds "
         "the tripod gait with them as 'tripod_learned_thr'",
     )
+    ap.add_argument(
+        "--detector",
+        help="a learned strike detector (strike_detector.npz of train.py or "
+        "experiments.detectors): adds the tripod gait with it as 'tripod_learned_det'",
+    )
     ap.add_argument("--seeds", type=int, default=32, help="randomised robots per cell")
     ap.add_argument("--seconds", type=float, default=20.0, help="episode length [s]")
     ap.add_argument("--warmup", type=float, default=1.0, help="ignored start of an episode [s]")
@@ -677,6 +699,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         model = ThresholdModel.load(args.thresholds)
         controllers.insert(1, GaitController("tripod_learned_thr", model))
+    if args.detector:
+        from hantr_rl.strike_detector import StrikeDetector
+
+        det = StrikeDetector.load(args.detector)
+        controllers.insert(1, GaitController("tripod_learned_det", detector=det))
     if args.bundle:
         learned = LearnedController(args.bundle)
         controllers.insert(0, learned)

@@ -555,6 +555,7 @@ def step(
     present_ticks: Any,
     goal_ticks: Any,
     threshold_ticks: Any = None,
+    detected: Any = None,
 ) -> tuple[GaitState, Any, dict[str, Any]]:
     """One control period of the gait (pure, branch-free).
 
@@ -566,6 +567,9 @@ def step(
         goal_ticks: the goals written last period [ticks], (24,).
         threshold_ticks: optional per-leg strike thresholds (6,) [ticks] for this period, e.g.
             from :mod:`hantr_rl.thresholds`; ``None`` uses ``p.threshold_ticks``.
+        detected: optional per-leg strike decisions (6,) bool of a learned detector
+            (:mod:`hantr_rl.strike_detector`); given, they replace the threshold test (still only
+            in segment C, and only in ``adaptive`` mode).
 
     Returns:
         ``(state, q_goal, info)``: the new state, joint goals for the next period [rad] (24,),
@@ -593,7 +597,8 @@ def step(
     in_descent = seg == DESCEND  # the detection window
     threshold = p.threshold_ticks if threshold_ticks is None else threshold_ticks
     threshold = xp.broadcast_to(xp.asarray(threshold, dtype=dtype), (spec.NUM_LEGS,))
-    strike = p.adaptive & in_descent & (error > threshold)
+    over = (error > threshold) if detected is None else xp.asarray(detected, dtype=bool)
+    strike = p.adaptive & in_descent & over
     # Fraction of segment C done, against its nominal length (0 outside C).
     c_len = xp.sqrt(
         p.descent_backstep * p.descent_backstep + (p.lift_height + depth) * (p.lift_height + depth)

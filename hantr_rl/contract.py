@@ -236,6 +236,9 @@ class Contract:
     before the contract named it (the ``runtime`` schedule then)."""
     threshold_model: str | None = None
     """File name of the learned strike thresholds in the bundle, or None."""
+    strike_detector: str | None = None
+    """File name of the learned strike detector in the bundle
+    (:class:`hantr_rl.strike_detector.StrikeDetector`), or None."""
     policy_files: Mapping[str, str] = field(default_factory=dict)
     versions: Mapping[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
@@ -339,6 +342,7 @@ class Contract:
             "gait_phase": {"frequency": self.gait_frequency},
             **({} if gait is None else {"gait": gait}),
             "threshold_model": self.threshold_model,
+            "strike_detector": self.strike_detector,
             "policy": dict(self.policy_files),
         }
 
@@ -406,6 +410,7 @@ def parse(
         gait=_gait(data, period) if mode == "residual" else None,
         bus_schedule=_bus_schedule(data, period, schedule_from_json),
         threshold_model=_file_name(data.get("threshold_model"), "threshold_model"),
+        strike_detector=_file_name(data.get("strike_detector"), "strike_detector"),
         policy_files=dict(_get(data, "policy", "")),
         versions=dict(data.get("versions", {})),
         format_version=int(version),

@@ -21,6 +21,10 @@ A bundle is a directory (format ``hantr-bundle``, version
 - ``threshold_model.npz`` (when the run fitted one): learned strike thresholds for the tripod
   gait (:class:`hantr_rl.thresholds.ThresholdModel`), named by the contract's
   ``threshold_model``; ``hantr-deploy --gait tripod --thresholds BUNDLE`` walks with them.
+- ``strike_detector.npz`` (when the run fitted one): the learned strike detector
+  (:class:`hantr_rl.strike_detector.StrikeDetector`), named by the contract's
+  ``strike_detector``; ``hantr-deploy --gait tripod --detector BUNDLE`` walks with it, and
+  ``--policy BUNDLE --detector BUNDLE`` runs it under a residual policy's gait.
 
 Every number in the contract comes from the run's own task object (``Locomotion``), never from a
 second copy. The bundle is built in a temporary directory beside the target and renamed into
@@ -43,12 +47,15 @@ from typing import Any
 import numpy as np
 
 import hantr_rl
+from hantr_rl import strike_detector
 from hantr_rl.contract import CONTRACT_FILE
 
 NUMPY_FILE = "policy.npz"
 ONNX_FILE = "policy.onnx"
 THRESHOLD_FILE = "threshold_model.npz"
 """The run's learned strike thresholds (:mod:`hantr_rl.training.strikes`), copied as is."""
+DETECTOR_FILE = strike_detector.DETECTOR_FILE
+"""The run's learned strike detector (:mod:`hantr_rl.training.detectors`), copied as is."""
 ONNX_OPSET = 18
 
 
@@ -335,10 +342,10 @@ def export_run(run_dir: str | Path, out: str | Path | None = None, overwrite: bo
             onnx_from_rsl(fn.actor, tmp / ONNX_FILE)
         else:
             onnx_from_weights(weights, tmp / ONNX_FILE)
-        thresholds = run_dir / THRESHOLD_FILE
-        if thresholds.is_file():  # fitted by train.py after the policy
-            shutil.copyfile(thresholds, tmp / THRESHOLD_FILE)
-            doc["threshold_model"] = THRESHOLD_FILE
+        for name, key in ((THRESHOLD_FILE, "threshold_model"), (DETECTOR_FILE, "strike_detector")):
+            if (run_dir / name).is_file():  # fitted by train.py after the policy
+                shutil.copyfile(run_dir / name, tmp / name)
+                doc[key] = name
         (tmp / CONTRACT_FILE).write_text(json.dumps(doc, indent=2) + "\n")
         if out.exists():
             old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old."))

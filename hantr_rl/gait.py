@@ -115,6 +115,7 @@ def step(
     present_ticks: jax.Array,
     goal_ticks: jax.Array,
     threshold_ticks: jax.Array | None = None,
+    detected: jax.Array | None = None,
 ) -> tuple[GaitState, jax.Array, dict[str, jax.Array]]:
     """One control period of the seamless tripod gait.
 
@@ -127,6 +128,8 @@ def step(
         threshold_ticks: optional per-leg strike thresholds (6,) [ticks] for this period (an
             adaptive model such as :class:`hantr_rl.thresholds.ThresholdModel`); ``None``
             uses ``params``' fixed threshold.
+        detected: optional per-leg decisions (6,) bool of a learned strike detector
+            (:mod:`hantr_rl.strike_detector`); they replace the threshold test.
 
     Returns:
         ``(state, q_goal, info)``: the new state, joint goals for the next period [rad] (24,) in
@@ -137,7 +140,13 @@ def step(
     """
     p = arrays(params)
     return _core.step(
-        jnp, p, state, jnp.asarray(present_ticks), jnp.asarray(goal_ticks), threshold_ticks
+        jnp,
+        p,
+        state,
+        jnp.asarray(present_ticks),
+        jnp.asarray(goal_ticks),
+        threshold_ticks,
+        detected,
     )
 
 

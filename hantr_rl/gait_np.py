@@ -99,6 +99,7 @@ def step(
     present_ticks: np.ndarray,
     goal_ticks: np.ndarray,
     threshold_ticks: np.ndarray | None = None,
+    detected: np.ndarray | None = None,
 ) -> tuple[GaitState, np.ndarray, dict[str, Any]]:
     """One control period of the seamless tripod gait.
 
@@ -110,6 +111,8 @@ def step(
         threshold_ticks: optional per-leg strike thresholds (6,) [ticks] for this period (an
             adaptive model such as :class:`hantr_rl.thresholds.ThresholdModel`); ``None``
             uses ``params``' fixed threshold.
+        detected: optional per-leg decisions (6,) bool of a learned strike detector
+            (:class:`hantr_rl.strike_detector.DetectorRunner`); they replace the threshold test.
 
     Returns:
         ``(state, q_goal, info)`` as :func:`hantr_rl.gait.step`: joint goals [rad] (24,).
@@ -120,7 +123,7 @@ def step(
         if a.shape != (_core.spec.NUM_JOINTS,):
             raise ValueError(f"{name} must have shape (24,), got {a.shape}")
     with np.errstate(all="ignore"):
-        return _core.step(np, arrays(params), state, present, goal, threshold_ticks)
+        return _core.step(np, arrays(params), state, present, goal, threshold_ticks, detected)
 
 
 def target_heights(params: GaitParams | GaitArrays, state: GaitState) -> Any:

@@ -13,6 +13,16 @@ Definitions (the benchmark and the thesis experiments use them as written here):
   otherwise it is a **midair stop** (a false strike: the gait freezes the leg in the air). A
   touchdown is recalled when a detection follows it within ``window`` steps, before the foot
   lifts again; the **latency** is the time from touchdown to that detection.
+- **Strike events per descent** (:func:`strike_events`, for the learned detectors of
+  :mod:`hantr_rl.strike_detector`, scored on rollouts with detection off): a *descent* is a
+  contiguous run of periods of one leg in segment C, the detection window. Its *touchdown* is
+  the first period in it with the foot in true contact (a foot that enters C on the ground
+  touches down in C's first period). Its *detection* is the first period in it in which the
+  detector fires (the gait latches that one: it ends the descent). A detection at or after the
+  touchdown is a *true strike*, and its **detection delay** is the periods from touchdown to
+  detection times ``dt``; a detection before the touchdown, or in a descent without one, is a
+  **false strike** (a mid-air stop); a touchdown without a detection is a *miss*. Precision,
+  recall and F1 count these events; mid-air stops are per robot and second.
 - A **body lift** is a rising edge of the torso rising more than ``lift_threshold`` above its
   episode median: the symptom of a strike detected late, when the descending leg pushes the
   robot up.
@@ -305,6 +315,101 @@ def strike_stats(
         detections=n_det,
         touchdowns=n_touch,
     )
+
+
+@dataclass(frozen=True)
+class StrikeEvents:
+    """Event counts of a strike detector per leg, and its delays (see the module docstring).
+
+    Attributes:
+        true_strikes: (L,) detections at or after the touchdown.
+        false_strikes: (L,) detections before the touchdown or without one (mid-air stops).
+        misses: (L,) touchdowns without a detection.
+        delays: (K,) detection delay of every true strike [s].
+        robot_seconds: episodes times their scored length [s], the mid-air rate's denominator.
+    """
+
+    true_strikes: np.ndarray
+    false_strikes: np.ndarray
+    misses: np.ndarray
+    delays: np.ndarray
+    robot_seconds: float
+
+    def f1(self, per_leg: bool = False) -> float | np.ndarray:
+        """F1 of the events: pooled over the legs, or per leg (L,); NaN without events."""
+        tp, fp, fn = (
+            (self.true_strikes, self.false_strikes, self.misses)
+            if per_leg
+            else (self.true_strikes.sum(), self.false_strikes.sum(), self.misses.sum())
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(tp + fp + fn > 0, 2.0 * tp / (2.0 * tp + fp + fn), np.nan)
+
+    def summary(self) -> dict[str, float]:
+        """Pooled precision, recall, F1, the worst leg's F1, the median delay [s], mid-air/s."""
+        tp, fp, fn = self.true_strikes.sum(), self.false_strikes.sum(), self.misses.sum()
+        nan = float("nan")
+        return {
+            "precision": float(tp / (tp + fp)) if tp + fp else nan,
+            "recall": float(tp / (tp + fn)) if tp + fn else nan,
+            "f1": float(self.f1()),
+            "f1_worst_leg": float(np.nanmin(self.f1(per_leg=True))),
+            "delay_median": float(np.median(self.delays)) if self.delays.size else nan,
+            "midair_per_s": float(fp / self.robot_seconds),
+            "touchdowns": float(tp + fn),
+        }
+
+
+def strike_events(
+    fired: np.ndarray,
+    contact: np.ndarray,
+    in_descent: np.ndarray,
+    dt: float,
+    done: np.ndarray | None = None,
+) -> StrikeEvents:
+    """Score a detector's output by descents (see the module docstring's definitions).
+
+    Args:
+        fired: the detector's decision each period (T, N, L), before any latching.
+        contact: true foot contact (T, N, L).
+        in_descent: the detection window, segment C (T, N, L).
+        dt: control period [s].
+        done: episode ends (T, N), optional: a descent that an episode end or the rollout's end
+            cuts short is not scored.
+    """
+    fired = _check("fired", fired, 3).astype(bool)
+    contact = _check("contact", contact, 3).astype(bool)
+    window = _check("in_descent", in_descent, 3).astype(bool)
+    if not (fired.shape == contact.shape == window.shape):
+        raise ValueError(
+            f"fired {fired.shape}, contact {contact.shape} and in_descent {window.shape} must "
+            "have the same (T, N, L) shape"
+        )
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0 s, got {dt}")
+    t_len, n, legs = fired.shape
+    cut = np.zeros((t_len, n), bool) if done is None else np.asarray(done, bool)
+    if cut.shape != (t_len, n):
+        raise ValueError(f"done must be (T, N) = {(t_len, n)}, got {cut.shape}")
+    tp, fp, fn = np.zeros(legs), np.zeros(legs), np.zeros(legs)
+    delays = []
+    starts = window & ~np.concatenate([np.zeros((1, n, legs), bool), window[:-1]], axis=0)
+    for t0, i, leg in np.argwhere(starts):
+        t = t0
+        while t < t_len and window[t, i, leg]:
+            t += 1
+        if t == t_len or cut[t0:t, i].any():
+            continue  # cut short: its outcome is unknown
+        hits = np.flatnonzero(fired[t0:t, i, leg])
+        touch = np.flatnonzero(contact[t0:t, i, leg])
+        if hits.size and (not touch.size or hits[0] < touch[0]):
+            fp[leg] += 1
+        elif touch.size and hits.size:
+            tp[leg] += 1
+            delays.append((hits[0] - touch[0]) * dt)
+        elif touch.size:
+            fn[leg] += 1
+    return StrikeEvents(tp, fp, fn, np.asarray(delays, float), float(n * t_len * dt))
 
 
 def body_lifts(height: np.ndarray, lift_threshold: float = 0.005) -> np.ndarray:

@@ -46,13 +46,13 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from hantr_rl import kinematics_np, spec
+from hantr_rl.atomic import write_npz_atomic
 
 FEATURE_NAMES = ("bias", "foottip_speed", "joint_speed", "jacobian_z", "target_height")
 FEATURE_SCALE = np.array([1.0, 0.3, 2.0, 0.2, 0.02])
@@ -179,17 +179,7 @@ class ThresholdModel:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write :meth:`to_arrays` to an ``.npz`` file atomically (temporary file + rename)."""
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".npz.tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **self.to_arrays())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        write_npz_atomic(path, self.to_arrays())
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ThresholdModel:

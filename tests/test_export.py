@@ -31,6 +31,7 @@ TINY = [
     "thresholds.directions=2",
     "thresholds.seconds=2.0",
     "thresholds.fit_steps=20",
+    "thresholds.detector_steps=50",
 ]
 
 
@@ -62,9 +63,19 @@ def test_bundle_files_and_contract(run):
     run_dir, cfg = run
     bundle = run_dir / "bundle"
     assert sorted(p.name for p in bundle.iterdir()) == sorted(
-        [export.CONTRACT_FILE, export.NUMPY_FILE, export.ONNX_FILE, export.THRESHOLD_FILE]
+        [
+            export.CONTRACT_FILE,
+            export.NUMPY_FILE,
+            export.ONNX_FILE,
+            export.THRESHOLD_FILE,
+            export.DETECTOR_FILE,
+        ]
     )
     doc = json.loads((bundle / export.CONTRACT_FILE).read_text())
+    assert doc["strike_detector"] == export.DETECTOR_FILE
+    from hantr_rl.strike_detector import StrikeDetector
+
+    assert StrikeDetector.load(bundle / export.DETECTOR_FILE).bus_schedule == "runtime"
     task = Locomotion(cfg.env)
     layout = task.observation_layout()
     assert doc["format"] == "hantr-bundle" and doc["format_version"] == 1

@@ -37,7 +37,8 @@ from typing import Any, Final
 
 import numpy as np
 
-from hantr_rl.training.run import CHECKPOINT_DIR, atomic_path
+from hantr_rl.atomic import atomic_path
+from hantr_rl.training.run import CHECKPOINT_DIR
 
 __all__ = [
     "BRAX_FORMAT",

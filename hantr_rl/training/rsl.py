@@ -29,10 +29,11 @@ from rsl_rl.runners import OnPolicyRunner
 
 from envs.batch_env import BatchLocomotion
 from envs.wrappers import RslRlVecEnv
+from hantr_rl.atomic import atomic_path
 from hantr_rl.gait import GaitState
 from hantr_rl.training.checkpoints import load_torch, tree_from_torch, tree_to_torch
 from hantr_rl.training.config import TrainConfig
-from hantr_rl.training.run import CHECKPOINT_DIR, Progress, atomic_path, latest_checkpoint
+from hantr_rl.training.run import CHECKPOINT_DIR, Progress, latest_checkpoint
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
 ENV_STATE_TYPES = (GaitState,)

@@ -22,9 +22,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
 import re
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from datetime import datetime, timezone
@@ -34,6 +32,7 @@ from typing import Any
 import yaml
 from tqdm import tqdm
 
+from hantr_rl.atomic import write_text_atomic
 from hantr_rl.config import ConfigError, to_dict
 from hantr_rl.training.config import TrainConfig, load_config
 
@@ -46,27 +45,6 @@ _CKPT_RE = re.compile(r"^(model|params)_(\d+)\.(pt|npz|pkl)$")
 # --------------------------------------------------------------------------------------------
 # Files
 # --------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """A temporary path next to ``path``; renamed onto ``path`` if the block succeeds."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
 
 
 def make_run_dir(cfg: TrainConfig, root: str | Path | None = None) -> Path:

@@ -30,8 +30,15 @@ import numpy as np
 
 from hantr_rl import metrics
 from hantr_rl import thresholds as th
+from hantr_rl.atomic import write_text_atomic
 from hantr_rl.gait import GaitParams
 
+TERRAIN_OPTIONS: dict[str, dict[str, Any]] = {
+    "flat": {},
+    "rough_low": {"terrain": "rough", "rough_amplitude": 0.02},
+    "rough_high": {"terrain": "rough", "rough_amplitude": 0.04},
+}
+"""Terrains of the strike data: :class:`envs.locomotion.LocomotionConfig` overrides."""
 THRESHOLD_FILE = "threshold_model.npz"
 """The fitted model in a run directory and in its bundle."""
 REPORT_FILE = "thresholds.json"
@@ -48,12 +55,10 @@ class StrikeFitConfig:
 
     enabled: bool = True
     """Fit thresholds after the policy and put them into the bundle."""
-    foottip_speeds: tuple[float, ...] = (0.1, 0.3, 0.5)
+    foottip_speeds: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5)
     """Foottip speeds of the data [m/s] (Table 6 spans 0.1 to 0.8)."""
-    terrains: tuple[str, ...] = ("flat", "rough")
-    """Terrains of the data: ``flat`` and ``rough`` (``rough_amplitude`` below)."""
-    rough_amplitude: float = 0.02
-    """Peak-to-peak height of the rough terrain of the data [m]."""
+    terrains: tuple[str, ...] = ("flat", "rough_low", "rough_high")
+    """Terrains of the data, from :data:`TERRAIN_OPTIONS` (2 and 4 cm rough ground)."""
     directions: int = 4
     """Directions of travel per speed, evenly spaced: half to fit, half to score (even)."""
     seconds: float = 4.0
@@ -63,7 +68,14 @@ class StrikeFitConfig:
     w_false: float = 10.0
     """Cost of a mid-air signal (false strike) against one period of detection delay."""
     fit_steps: int = 500
-    """optax Adam steps (full batch)."""
+    """optax Adam steps (full batch) of the Jacobian-scaled threshold."""
+    detector: bool = True
+    """Also fit the learned strike detectors (:mod:`hantr_rl.training.detectors`), keep the
+    one with the best held-out F1 as ``strike_detector.npz`` and export it into the bundle."""
+    detector_hidden: tuple[int, ...] = (8,)
+    """Hidden layer widths of the classifier."""
+    detector_steps: int = 2000
+    """optax Adam steps (full batch) of the classifier."""
     gait: GaitParams = field(default_factory=GaitParams)
     """The gait the thresholds are for: its geometry (body height, stance, descent) shapes the
     errors; its direction and foottip speed are replaced by the data's."""
@@ -77,11 +89,79 @@ class StrikeFitConfig:
             )
         if not self.foottip_speeds or min(self.foottip_speeds) <= 0:
             raise ValueError("thresholds.foottip_speeds must be a non-empty list of speeds > 0")
-        bad = [t for t in self.terrains if t not in ("flat", "rough")]
+        bad = [t for t in self.terrains if t not in TERRAIN_OPTIONS]
         if bad or not self.terrains:
-            raise ValueError(f"thresholds.terrains must be from ['flat', 'rough'], got {bad}")
+            raise ValueError(
+                f"thresholds.terrains must be from {sorted(TERRAIN_OPTIONS)}, got {bad}"
+            )
         if not self.seconds > 0 or self.oracle_delay < 1 or self.fit_steps < 1:
             raise ValueError("thresholds.seconds, oracle_delay and fit_steps must be positive")
+        if self.detector_steps < 1 or not self.detector_hidden or min(self.detector_hidden) < 1:
+            raise ValueError(
+                "thresholds.detector_steps must be >= 1 and detector_hidden a non-empty list "
+                "of widths >= 1"
+            )
+
+
+def rollouts(
+    terrain_options: Mapping[str, Any],
+    speeds: Sequence[float],
+    directions: int,
+    steps: int,
+    seed: int,
+    gait: GaitParams | None = None,
+    oracle_delay: int = 3,
+    *,
+    randomization: Mapping[str, Any] | None = None,
+    model_options: Mapping[str, Any] | None = None,
+    direction_span: float = 2.0 * math.pi,
+) -> tuple[Any, np.ndarray, np.ndarray]:
+    """Gait rollouts with detection off, and each environment's foottip speed and direction.
+
+    The rollout is an :class:`envs.gait_policy.GaitRollout`.
+
+    Args:
+        terrain_options: keyword overrides of :class:`envs.locomotion.LocomotionConfig`.
+        speeds: foottip speeds [m/s]; each runs ``directions`` evenly spaced directions.
+        directions: directions of travel per speed.
+        steps: control periods per rollout.
+        seed: seed of the environments (randomised robots).
+        gait: the gait geometry (default ``GaitParams()``); direction and speed are replaced.
+        oracle_delay: periods of true contact before a descent is ended.
+        randomization: overrides of :class:`envs.locomotion.RandomizationConfig` (e.g. shifted
+            servos: ``servo_gain_scale=(2.0, 2.0)`` is compliance slope 16).
+        model_options: :class:`envs.hantr_model.ModelOptions` overrides (e.g. ``steps_start``).
+        direction_span: the directions are spread evenly over this angle [rad], centred on +x
+            of the torso when less than a turn (with ``init_yaw=0``: up the steps).
+    """
+    import dataclasses as dc
+
+    from envs import gait_policy
+    from envs.batch_env import BatchLocomotion
+    from envs.locomotion import LocomotionConfig
+
+    base = gait if gait is not None else GaitParams()
+    speed = np.repeat(np.asarray(speeds, float), directions)
+    if direction_span >= 2.0 * math.pi:
+        angles = np.arange(directions) * 2.0 * math.pi / directions
+    else:
+        angles = (np.arange(directions) + 0.5) / directions * direction_span - direction_span / 2
+    direction = np.tile(angles, len(speeds))
+    cfg = LocomotionConfig(action_mode="joint_absolute", **terrain_options)
+    if randomization:
+        cfg = dc.replace(cfg, randomization=dc.replace(cfg.randomization, **randomization))
+    env = BatchLocomotion(len(speed), cfg, seed=seed, **(model_options or {}))
+    params = [
+        dataclasses.replace(
+            base,
+            direction=float(a),
+            foottip_speed=float(v),
+            threshold_ticks=NEVER_FIRES,
+            control_period=cfg.ctrl_dt,
+        )
+        for a, v in zip(direction, speed, strict=True)
+    ]
+    return gait_policy.rollout(env, params, steps, oracle_delay=oracle_delay), speed, direction
 
 
 def collect(
@@ -93,38 +173,16 @@ def collect(
     gait: GaitParams | None = None,
     oracle_delay: int = 3,
 ) -> tuple[th.StrikeDataset, np.ndarray, np.ndarray]:
-    """Rollouts with detection off: the dataset, and each environment's speed and direction.
+    """The threshold model's dataset of :func:`rollouts`, each environment's speed, direction."""
+    r, speed, direction = rollouts(
+        terrain_options, speeds, directions, steps, seed, gait, oracle_delay
+    )
+    return dataset_of(r, speed), speed, direction
 
-    Args:
-        terrain_options: keyword overrides of :class:`envs.locomotion.LocomotionConfig`.
-        speeds: foottip speeds [m/s]; each runs ``directions`` evenly spaced directions.
-        directions: directions of travel per speed.
-        steps: control periods per rollout.
-        seed: seed of the environments (randomised robots).
-        gait: the gait geometry (default ``GaitParams()``); direction and speed are replaced.
-        oracle_delay: periods of true contact before a descent is ended.
-    """
-    from envs import gait_policy
-    from envs.batch_env import BatchLocomotion
-    from envs.locomotion import LocomotionConfig
 
-    base = gait if gait is not None else GaitParams()
-    speed = np.repeat(np.asarray(speeds, float), directions)
-    direction = np.tile(np.arange(directions) * 2.0 * math.pi / directions, len(speeds))
-    cfg = LocomotionConfig(action_mode="joint_absolute", **terrain_options)
-    env = BatchLocomotion(len(speed), cfg, seed=seed)
-    params = [
-        dataclasses.replace(
-            base,
-            direction=float(a),
-            foottip_speed=float(v),
-            threshold_ticks=NEVER_FIRES,
-            control_period=cfg.ctrl_dt,
-        )
-        for a, v in zip(direction, speed, strict=True)
-    ]
-    r = gait_policy.rollout(env, params, steps, oracle_delay=oracle_delay)
-    data = th.dataset(
+def dataset_of(r: Any, speed: np.ndarray) -> th.StrikeDataset:
+    """The threshold model's :class:`hantr_rl.thresholds.StrikeDataset` of a rollout."""
+    return th.dataset(
         r.present_ticks,
         r.error_ticks,
         r.in_descent,
@@ -134,7 +192,6 @@ def collect(
         speed,
         r.dt,
     )
-    return data, speed, direction
 
 
 def concat(parts: Sequence[th.StrikeDataset]) -> th.StrikeDataset:
@@ -205,12 +262,13 @@ def fit_for_run(cfg: StrikeFitConfig, run_dir: str | Path, seed: int, ctrl_dt: f
     Returns:
         The path of the model file.
     """
+    from hantr_rl.training import detectors
+
     run_dir = Path(run_dir)
-    options = {"flat": {}, "rough": {"terrain": "rough", "rough_amplitude": cfg.rough_amplitude}}
     steps = int(round(cfg.seconds / ctrl_dt))
-    sets = {
-        t: collect(
-            options[t],
+    runs = {
+        t: rollouts(
+            TERRAIN_OPTIONS[t],
             cfg.foottip_speeds,
             cfg.directions,
             steps,
@@ -220,18 +278,29 @@ def fit_for_run(cfg: StrikeFitConfig, run_dir: str | Path, seed: int, ctrl_dt: f
         )
         for t in cfg.terrains
     }
+    sets = {t: (dataset_of(r, v), v, d) for t, (r, v, d) in runs.items()}
     model, rows = fit_and_score(sets, cfg.foottip_speeds, cfg.w_false, cfg.fit_steps)
     path = run_dir / THRESHOLD_FILE
     model.save(path)
-    report = {
+    report: dict[str, Any] = {
         "features": list(th.FEATURE_NAMES),
         "weights": [float(w) for w in model.weights],
         "min_ticks": float(model.min_ticks),
         "held_out": rows,
     }
-    tmp = run_dir / f".{REPORT_FILE}.tmp"
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    tmp.replace(run_dir / REPORT_FILE)
+    if cfg.detector:
+        data = {t: detectors.from_rollout(r, v) for t, (r, v, _) in runs.items()}
+        det, det_rows = detectors.fit_and_choose(
+            data,
+            model,
+            hidden=cfg.detector_hidden,
+            steps=cfg.detector_steps,
+            seed=seed,
+        )
+        det.save(run_dir / detectors.DETECTOR_FILE)
+        report["detector"] = det.kind
+        report["detectors_held_out"] = det_rows
+    write_text_atomic(run_dir / REPORT_FILE, json.dumps(report, indent=2) + "\n")
     return path
 
 
