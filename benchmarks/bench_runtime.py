@@ -1,18 +1,26 @@
 """The runtime's own compute per control cycle on this CPU, bus excluded.
 
-    python benchmarks/bench_runtime.py [--cycles 2000] [--hidden 256,128,128]
+    python benchmarks/bench_runtime.py [--cycles 2000] [--hidden 256,128,128] [--bundle DIR]
+        [--repeats 5]
 
 What one cycle costs between reading the servos and writing the goals:
 
 * ``policy (joint)``: observation from a reading, the numpy MLP (default 256-128-128, ELU, the
   size rsl_rl trains), action to joint goals, safety filter, goal ticks, safety monitor;
 * ``policy (foottip)``: the same with the foottip action mode (adds the numpy IKT of six legs);
+* ``policy (residual)``: the same over the tripod gait (:mod:`hantr_rl.gait_np`): the gait's
+  period, its foot targets in the observation, the residual through the IKT;
+* ``bundle``: with ``--bundle``, an exported policy bundle as ``hantr-deploy`` loads it
+  (onnxruntime when installed), on the numpy MLP and, where the bundle has one, onnxruntime;
 * ``tripod gait``: the thesis's gait (:mod:`hantr_rl.gait_np`, its IKT included), filter,
   ticks, monitor;
 * ``safety only``: filter, goal ticks and monitor.
 
-Prints the median and 99th percentile per cycle in microseconds; the target is <= 1 ms. The
-bundle is a random network written to a temporary directory with numpy.
+Each case runs ``--repeats`` blocks of ``--cycles`` cycles, the cases interleaved block by block
+so that all see the same load. Prints, per cycle, the median of the blocks' medians of the CPU
+time of the thread (what the load of other processes changes least) and of the wall time, and
+the wall time's 99th percentile, in microseconds; the target is <= 1 ms. The networks are
+random, written to a temporary directory with numpy.
 """
 
 from __future__ import annotations
@@ -27,19 +35,22 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.bundle import load_bundle
+from deploy.bundle import BundleError, load_bundle
 from deploy.controllers import ControlInput, PolicyController, TripodGaitController
 from deploy.feedback import Reading
 from deploy.safety import SafetyFilter, SafetyMonitor
 from hantr_rl import contract as sim2real
-from hantr_rl import spec
+from hantr_rl import gait_np, spec
 
 TARGET_S = 1e-3
 N = spec.NUM_JOINTS
 
 
 def make_bundle(root: Path, mode: str, hidden: tuple[int, ...]) -> Path:
-    """A bundle with a random MLP and the environment's observation without the IMU."""
+    """A bundle with a random MLP and the environment's observation without the IMU.
+
+    A ``residual`` bundle walks over the default tripod gait at the 20 ms period.
+    """
     contract = sim2real.Contract(
         control_period=0.02,
         default_pose=np.zeros(N),
@@ -51,6 +62,7 @@ def make_bundle(root: Path, mode: str, hidden: tuple[int, ...]) -> Path:
         max_speed=0.35,
         max_yaw_rate=0.5,
         gait_frequency=1.5,
+        gait=gait_np.GaitParams(control_period=0.02) if mode == "residual" else None,
         policy_files={"onnx": "policy.onnx", "numpy": "policy.npz"},
     )
     rng = np.random.default_rng(0)
@@ -84,53 +96,87 @@ def _reading(rng: np.random.Generator) -> Reading:
     )
 
 
-def time_cycles(controller: Callable[[ControlInput], np.ndarray] | None, cycles: int) -> np.ndarray:
-    """Per-cycle seconds of controller + safety filter + ticks + monitor."""
+def time_cycles(
+    controller: Callable[[ControlInput], np.ndarray] | None, cycles: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cycle seconds of controller + safety filter + ticks + monitor: (wall, thread CPU)."""
     rng = np.random.default_rng(1)
     filt = SafetyFilter(period=0.02)
     filt.reset(np.zeros(N))
     monitor = SafetyMonitor()
     readings = [_reading(rng) for _ in range(64)]
-    out = np.empty(cycles)
+    wall, cpu = np.empty(cycles), np.empty(cycles)
     for k in range(cycles):
         r = readings[k % len(readings)]
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         inp = ControlInput(r.t, 0.02, r, filt.goal_ticks(), np.array([0.2, 0.0, 0.0]))
         verdict = monitor.assess(r.staleness, r.temperature, r.voltage)
         goal = controller(inp) if controller is not None else filt.last
         filt.filter(goal)
         filt.goal_ticks()
-        out[k] = time.perf_counter() - t0
+        wall[k], cpu[k] = time.perf_counter() - t0, time.thread_time() - c0
         del verdict
-    return out
+    return wall, cpu
 
 
 def main() -> None:
     """Print the per-cycle figures."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--cycles", type=int, default=2000)
+    ap.add_argument("--cycles", type=int, default=2000, help="cycles per block")
+    ap.add_argument("--repeats", type=int, default=5, help="blocks per case, interleaved")
     ap.add_argument("--hidden", default="256,128,128", help="hidden layer sizes")
+    ap.add_argument("--bundle", help="also time this exported bundle")
     args = ap.parse_args()
     hidden = tuple(int(h) for h in args.hidden.split(","))
     with tempfile.TemporaryDirectory() as tmp:
         cases: dict[str, Callable[[ControlInput], np.ndarray] | None] = {}
-        for mode in ("joint", "foottip"):
+        for mode in ("joint", "foottip", "residual"):
             ctrl = PolicyController(
                 load_bundle(make_bundle(Path(tmp), mode, hidden), backend="numpy")
             )
             ctrl.reset(np.zeros(N))
             cases[f"policy ({mode}, numpy {args.hidden})"] = ctrl.act
+        if args.bundle:
+            for backend in ("numpy", "onnx"):
+                try:
+                    bundle = load_bundle(args.bundle, backend=backend)
+                except BundleError as exc:  # no ONNX file, or no onnxruntime
+                    print(f"  bundle on {backend}: {exc}")
+                    continue
+                ctrl = PolicyController(bundle, _StillImu() if bundle.contract.needs_imu else None)
+                ctrl.reset(np.zeros(N))
+                name = f"bundle ({bundle.contract.action_mode}, {bundle.policy.backend})"
+                cases[name] = ctrl.act
         gait = TripodGaitController()
         gait.reset(np.zeros(N))
         cases["tripod gait (gait_np)"] = gait.act
         cases["safety only"] = None
-        print(f"runtime compute per cycle, {args.cycles} cycles, target <= {TARGET_S * 1e6:.0f} us")
-        for name, ctrl in cases.items():
+        print(
+            f"runtime compute per cycle, {args.repeats} x {args.cycles} cycles a case,"
+            f" target <= {TARGET_S * 1e6:.0f} us"
+        )
+        for ctrl in cases.values():
             time_cycles(ctrl, min(200, args.cycles))  # warm up
-            t = time_cycles(ctrl, args.cycles)
-            med, p99 = np.median(t) * 1e6, np.percentile(t, 99) * 1e6
-            flag = "ok" if med <= TARGET_S * 1e6 else "OVER"
-            print(f"  {name:40s} median {med:7.1f} us   p99 {p99:7.1f} us   {flag}")
+        medians = {name: [] for name in cases}
+        for _ in range(args.repeats):
+            for name, ctrl in cases.items():
+                wall, cpu = time_cycles(ctrl, args.cycles)
+                medians[name].append((np.median(cpu), np.median(wall), np.percentile(wall, 99)))
+        for name, m in medians.items():
+            cpu, wall, p99 = (float(np.median(col)) * 1e6 for col in zip(*m, strict=True))
+            flag = "ok" if cpu <= TARGET_S * 1e6 else "OVER"
+            print(
+                f"  {name:40s} CPU median {cpu:7.1f} us   wall median {wall:7.1f} us"
+                f"   p99 {p99:7.1f} us   {flag}"
+            )
+
+
+class _StillImu:
+    """A level, still torso, for a bundle that observes the IMU."""
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        """Zero rate of turn (3,) [rad/s] and gravity straight down (3,)."""
+        return np.zeros(3), np.array([0.0, 0.0, -1.0])
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Examples::
     hantr-deploy --port /dev/ttyUSB0 --imu /dev/ttyUSB1 --policy runs/imu/bundle
     hantr-deploy --port /dev/ttyUSB0 --pose sit
     hantr-deploy --port /dev/pts/5 --gait tripod --dry-run      # reads, prints, no torque
+    hantr-deploy --port /dev/ttyUSB0 --sysid --log sysid.csv    # torso on a stand: a log to fit
 
 Ctrl-C (or SIGTERM) ends the run in order: the robot sits down and its torque goes off; a
 second Ctrl-C skips the sit ramp. With ``--imu`` the Xsens MTi-30 is configured and read every
@@ -129,6 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--gait", choices=("tripod",), help="the thesis's fixed-threshold gait")
     what.add_argument("--policy", type=Path, help="directory of an exported policy bundle")
     what.add_argument("--pose", choices=("sit", "home"), help="go to a pose and hold it")
+    what.add_argument(
+        "--sysid",
+        action="store_true",
+        help="servo identification routine (deploy.sysid), torso on a stand, legs in the air:"
+        " steps and chirps per joint group inside the safety limits; needs --log; fit the log"
+        " with python -m hantr_rl.sysid",
+    )
     ap.add_argument("--dry-run", action="store_true", help="no torque: read and print goals")
     ap.add_argument(
         "--rate",
@@ -317,6 +325,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error(f"--duration must be positive [s], got {args.duration}")
     if args.max_tilt is not None and args.imu is None:
         ap.error("--max-tilt needs --imu: only the IMU measures the tilt")
+    if args.sysid and args.log is None:
+        ap.error("--sysid needs --log FILE: the log is what python -m hantr_rl.sysid fits")
     imu = None
     try:
         imu = _open_imu(args)
@@ -352,9 +362,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     log = CsvLog(args.log) if args.log else None
     runtime = Runtime(bus, controller, config, log=log, out=lambda s: print(s, flush=True), imu=imu)
+    duration = args.duration
+    if args.sysid:  # the routine, then the run ends (a shorter --duration cuts it)
+        routine = controller.profile.duration  # type: ignore[attr-defined]
+        duration = routine if duration is None else min(duration, routine)
+        print(f"hantr-deploy: sysid routine of {routine:.0f} s; the torso must be on a stand")
     try:
         with stop_on_signals(runtime), raised_priority():
-            summary = runtime.run(args.duration)
+            summary = runtime.run(duration)
     except StartupError as exc:
         print(f"hantr-deploy: start-up failed: {exc}", file=sys.stderr)
         return EXIT_USAGE

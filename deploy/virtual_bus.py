@@ -555,6 +555,11 @@ class VirtualBus(PtyDevice):
         angle_limits: CW/CCW limits at power-on: ``factory`` (0..1023), ``table4`` or
             ``cable_safe`` (the joint limits, see :func:`angle_limit_ticks`).
         seed: seed of the fault-injection random numbers.
+        read_latency: how long after a READ or BULK_READ arrives the servos sample their
+            present values [s] (their replies come that much later): a servo or adapter slower
+            than the wire model, as the servo identification's hidden truth (``python -m
+            envs.virtual_robot --read-latency-ms``). The simulation runs ahead to the sample;
+            the host cannot write before the replies, so no write lands in the past.
     """
 
     def __init__(
@@ -567,8 +572,12 @@ class VirtualBus(PtyDevice):
         faults: FaultConfig | None = None,
         angle_limits: AngleLimits = "factory",
         seed: int | None = None,
+        read_latency: float = 0.0,
     ) -> None:
         super().__init__("virtual-bus")
+        if not (math.isfinite(read_latency) and read_latency >= 0):
+            raise ValueError(f"read_latency must be >= 0 seconds, got {read_latency!r}")
+        self.read_latency = read_latency
         self.bulk_read = bulk_read
         self.baud = baud
         self.usb_latency = usb_latency
@@ -745,13 +754,19 @@ class VirtualBus(PtyDevice):
         inst, params, target = packet.code, packet.params, packet.servo_id
         tx_bytes = len(packet.encode())
         if inst == p.Instruction.SYNC_WRITE:
+            end = start + self._timing(0.0).wire_time(tx_bytes)
             if target == p.BROADCAST_ID:
+                # The goals take effect at the packet's last byte, as deploy.schedule models.
+                self._advance(end)
                 self._sync_write(params)
-            return start + self._timing(0.0).wire_time(tx_bytes)
+            return end
         if inst == p.Instruction.BULK_READ:
             if target == p.BROADCAST_ID and self.bulk_read:
+                start = self._sample_late(start)
                 return self._bulk_read(params, tx_bytes, start)
             return start + self._timing(0.0).wire_time(tx_bytes)
+        if inst == p.Instruction.READ:
+            start = self._sample_late(start)
         replies = []
         for servo in self._listening(target):
             reply_id, level = servo.servo_id, servo.status_return_level  # before a RESET
@@ -762,6 +777,13 @@ class VirtualBus(PtyDevice):
             if target != p.BROADCAST_ID and servo.answers(inst, level):
                 replies.append((servo, p.status_packet(reply_id, standing | error, data)))
         return self._schedule_parallel(replies, tx_bytes, start)
+
+    def _sample_late(self, start: float) -> float:
+        """Run the simulation ``read_latency`` past ``start``; the read is served from there."""
+        if self.read_latency > 0:
+            start += self.read_latency
+            self._advance(start)
+        return start
 
     def _sync_write(self, params: bytes) -> None:
         if len(params) < 3:
@@ -781,12 +803,20 @@ class VirtualBus(PtyDevice):
         t = start + self._timing(0.0).wire_time(tx_bytes)
         if len(params) < 4 or params[0] != 0 or (len(params) - 1) % 3:
             return t
+        listening = self._listening()  # once: reading changes no ID and no baud
+        first = {}
+        for servo in listening:
+            first.setdefault(servo.servo_id, servo)
         for k in range(1, len(params), 3):
             length, servo_id, address = params[k], params[k + 1], params[k + 2]
-            candidates = self._listening(servo_id)
-            if not candidates or not candidates[0].answers(p.Instruction.BULK_READ):
+            servo = first.get(servo_id)
+            if servo_id == p.BROADCAST_ID and listening:
+                servo = listening[0]
+            if servo is None or not servo.answers(p.Instruction.BULK_READ):
                 return t  # The next servo waits for this one's reply forever.
-            servo = candidates[0]
+            # Each servo samples as its own reply starts (deploy.schedule.runtime_schedule),
+            # not when the instruction arrives: the last one 3 ms later at 1 Mbps.
+            self._advance(t + servo.return_delay)
             flags = servo.conditions()
             error, data = servo.read(address, length)
             packet = p.status_packet(servo.servo_id, flags | error, data)

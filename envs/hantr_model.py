@@ -206,6 +206,8 @@ def step_geom_names(count: int) -> tuple[str, ...]:
 
 KEY_HOME: Final = "home"
 KEY_SIT: Final = "sit"
+STAND_HEIGHT: Final = 0.5
+"""Torso height of ``stand=True`` [m]: a stretched leg reaches about 0.31 m, so no foot touches."""
 
 TERRAINS: Final = ("flat", "rough", "slope", "steps")
 PAYLOADS: Final = ("as_built", "autonomous")
@@ -375,6 +377,9 @@ class ModelOptions:
             let a loaded foot creep; above 1, friction is stiffer than the normal force and
             the creep shrinks (measured on the default 0.2 rad slope, feet held at q = 0 by the
             servo law: about 7.7 mm/s at 1, 1.6 mm/s at 10, 0.6 mm/s at 30, pyramidal cone).
+        stand: the torso on a stand: welded to the world :data:`STAND_HEIGHT` above the
+            ground (both keyframes too), the legs in the air, as for servo identification
+            (``hantr-deploy --sysid``, :mod:`envs.replay`).
     """
 
     payload: str = "as_built"
@@ -420,6 +425,7 @@ class ModelOptions:
     ls_iterations: int = 20
     cone: str = "pyramidal"
     impratio: float = 10.0
+    stand: bool = False
 
     def __post_init__(self) -> None:
         """Validate every option; raise ``ValueError`` naming the option and what is valid."""
@@ -460,7 +466,7 @@ class ModelOptions:
         _number("slope_angle", self.slope_angle, low=-math.pi / 2, high=math.pi / 2, open_=True)
         for name in ("rough_seed", "step_count", "iterations", "ls_iterations"):
             _integer(name, getattr(self, name), low=0 if name == "rough_seed" else 1)
-        for name in ("shin_collision", "torso_collision"):
+        for name in ("shin_collision", "torso_collision", "stand"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         _vector("servo_size", self.servo_size, 3, positive=True)
@@ -763,8 +769,20 @@ def make_mj_spec(options: ModelOptions | None = None, /, **overrides: Any) -> mu
     _add_visuals(s)
     _add_terrain(s, opts)
 
-    torso = s.worldbody.add_body(name=TORSO_BODY, pos=[0.0, 0.0, home_torso_height()])
+    height = STAND_HEIGHT if opts.stand else home_torso_height()
+    torso = s.worldbody.add_body(name=TORSO_BODY, pos=[0.0, 0.0, height])
     torso.add_freejoint(name=FREE_JOINT)
+    if opts.stand:
+        # A weld rather than no free joint: the model keeps its layout (qpos, indices). With
+        # the stiffest stable reference (two timesteps) and an impedance near 1 the torso moves
+        # by micrometres under swinging legs (MuJoCo's default impedance: millimetres).
+        s.add_equality(
+            type=mujoco.mjtEq.mjEQ_WELD,
+            name1=TORSO_BODY,
+            objtype=mujoco.mjtObj.mjOBJ_BODY,
+            solref=[2.0 * opts.timestep, 1.0],
+            solimp=[0.9999, 0.9999, 0.001, 0.5, 2.0],
+        )
     _add_torso(s, torso, opts)
     for leg in LEGS:
         _add_leg(s, torso, leg, opts)
@@ -1086,6 +1104,8 @@ def _add_keyframes(s: mujoco.MjSpec, opts: ModelOptions) -> None:
     if q_sit is not None:
         poses[KEY_SIT] = (opts.resolved_torso_half_height, np.tile(q_sit, spec.NUM_LEGS))
     for name, (height, q) in poses.items():
+        if opts.stand:
+            quat, normal, height = np.array([1.0, 0.0, 0.0, 0.0]), _UP, STAND_HEIGHT
         ctrl = q if opts.actuator == "position" else np.zeros_like(q)
         s.add_key(name=name, qpos=np.concatenate([height * normal, quat, q]), ctrl=ctrl)
 

@@ -40,7 +40,7 @@ import numpy as np
 
 from deploy import schedule as bus
 from envs import hantr_model
-from envs.servo import ServoParams, servo_torque
+from envs.servo import DEFAULT_SERVO, ServoCalibration, ServoParams, read_calibration, servo_torque
 from hantr_rl import _gait_core, gait, kinematics, spec
 from hantr_rl import contract as sim2real
 from hantr_rl.contract import Segment as ObsSegment
@@ -201,6 +201,11 @@ class LocomotionConfig:
     rough_seed: int = 0
     slope_angle: float = math.radians(10.0)
     payload: Literal["as_built", "autonomous"] = "as_built"
+    servo_params: str | None = None
+    """A servo calibration file (``python -m hantr_rl.sysid``'s ``servo.json``) replacing the
+    datasheet's servo, gearbox friction and damping; the randomisation's servo scales apply to
+    it, and its supply voltage and read delay ranges are moved to centre on the fitted ones
+    (same widths). ``None``: the datasheet's."""
 
     def __post_init__(self) -> None:
         """Validate on the host, with messages that say what to fix."""
@@ -233,6 +238,19 @@ class LocomotionConfig:
             bus.sim_timing(self.schedule, self.sim_dt)
         except ValueError as exc:
             raise ValueError(f"bus_schedule={self.bus_schedule!r}: {exc}") from None
+        if self.servo_params is not None:
+            lo, hi = centred(lat, self.calibration.read_delay, floor=0.0)
+            if hi >= self.ctrl_dt:
+                raise ValueError(
+                    f"servo_params {self.servo_params}: read delay {hi:.4f} s reaches ctrl_dt"
+                )
+
+    @property
+    def calibration(self) -> ServoCalibration:
+        """The servo calibration of ``servo_params`` (the datasheet's if None); read each call."""
+        if self.servo_params is None:
+            return ServoCalibration()
+        return read_calibration(self.servo_params)
 
     @property
     def n_substeps(self) -> int:
@@ -243,6 +261,13 @@ class LocomotionConfig:
     def schedule(self) -> bus.BusSchedule:
         """The bus schedule ``bus_schedule`` at ``ctrl_dt``."""
         return bus.named(self.bus_schedule, self.ctrl_dt)
+
+
+def centred(span: tuple[float, float], centre: float, floor: float) -> tuple[float, float]:
+    """``span`` moved to centre on ``centre``, its width kept, not below ``floor``."""
+    half = 0.5 * (span[1] - span[0])
+    lo = max(floor, centre - half)
+    return lo, lo + 2.0 * half
 
 
 def default_config() -> LocomotionConfig:
@@ -272,6 +297,19 @@ class Locomotion:
     def __init__(self, config: LocomotionConfig | None = None, **model_options: Any) -> None:
         self.config = config if config is not None else default_config()
         cfg = self.config
+        cal = cfg.calibration
+        self.servo_base: ServoParams = cal.servo_params() if cfg.servo_params else DEFAULT_SERVO
+        """The servo the randomisation scales: the calibration's, or the datasheet's."""
+        r = cfg.randomization
+        # Supply and read delay: their values without randomisation, and the ranges drawn
+        # from; a calibration moves the ranges to centre on its fit.
+        self._voltage, self._voltage_range = spec.PACK_NOMINAL_VOLTAGE, r.supply_voltage
+        self._read_delay, self._read_delay_range = 0.0, r.read_delay
+        if cfg.servo_params is not None:
+            self._voltage = float(self.servo_base.voltage)
+            self._voltage_range = centred(r.supply_voltage, self._voltage, floor=1.0)
+            self._read_delay = max(cal.read_delay, 0.0)
+            self._read_delay_range = centred(r.read_delay, self._read_delay, floor=0.0)
         options = dict(
             terrain=cfg.terrain,
             payload=cfg.payload,
@@ -280,6 +318,10 @@ class Locomotion:
             slope_angle=cfg.slope_angle,
             timestep=cfg.sim_dt,
         )
+        if cfg.servo_params is not None:
+            options.update(
+                joint_frictionloss=cal.joint_frictionloss, joint_damping=cal.joint_damping
+            )
         options.update(model_options)
         self.mj_model: mujoco.MjModel = hantr_model.make_mj_model(**options)
         self.idx = hantr_model.model_indices(self.mj_model)
@@ -387,8 +429,8 @@ class Locomotion:
                 "tibia_delta": jnp.zeros(spec.NUM_LEGS),
                 "servo_gain": jnp.ones(spec.NUM_JOINTS),
                 "servo_torque": jnp.ones(spec.NUM_JOINTS),
-                "supply_voltage": jnp.asarray(spec.PACK_NOMINAL_VOLTAGE),
-                "read_delay": jnp.asarray(0.0),
+                "supply_voltage": jnp.asarray(self._voltage),
+                "read_delay": jnp.asarray(self._read_delay),
             }
         ks = jax.random.split(rng, 8)
 
@@ -402,8 +444,8 @@ class Locomotion:
             "tibia_delta": u(ks[3], r.tibia_length_delta, (spec.NUM_LEGS,)),
             "servo_gain": u(ks[4], r.servo_gain_scale, (spec.NUM_JOINTS,)),
             "servo_torque": u(ks[5], r.servo_torque_scale, (spec.NUM_JOINTS,)),
-            "supply_voltage": u(ks[6], r.supply_voltage),
-            "read_delay": u(ks[7], r.read_delay),
+            "supply_voltage": u(ks[6], self._voltage_range),
+            "read_delay": u(ks[7], self._read_delay_range),
         }
 
     def model_fields(self, xp: Any = np) -> dict[str, Any]:
@@ -534,9 +576,11 @@ class Locomotion:
         ``info`` needs ``servo_gain``, ``servo_torque`` (24,) and ``supply_voltage`` (a scalar,
         or (N, 1) for a batch).
         """
-        params = ServoParams(
-            compliance_slope=float(spec.AX12_FACTORY_COMPLIANCE_SLOPE) / info["servo_gain"],
-            stall_torque=spec.AX12_STALL_TORQUE * info["servo_torque"],
+        base = self.servo_base
+        params = dataclasses.replace(
+            base,
+            compliance_slope=base.compliance_slope / info["servo_gain"],
+            stall_torque=base.stall_torque * info["servo_torque"],
             voltage=info["supply_voltage"],
         )
         return servo_torque(goal, q, qd, params, xp=xp)

@@ -48,15 +48,24 @@ jitted function).
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hantr_rl import spec
 
-__all__ = ["DEFAULT_SERVO", "ServoParams", "servo_torque"]
+__all__ = [
+    "DEFAULT_SERVO",
+    "ServoCalibration",
+    "ServoParams",
+    "read_calibration",
+    "servo_torque",
+]
 
 ArrayLike = Any  # a float, numpy array or jax array; kept loose so both namespaces type-check
 
@@ -168,3 +177,128 @@ def servo_torque(
     stall = params.stall_torque * params.voltage_scale
     tau = stall * duty - params.back_emf_damping * qd
     return xp.clip(tau, -stall, stall)
+
+
+# --------------------------------------------------------------------------------------------
+# A calibration: the servo law and the joints fitted to a robot's logs, as a JSON file
+# --------------------------------------------------------------------------------------------
+CALIBRATION_FORMAT = "hantr-servo-calibration"
+"""The ``format`` of a calibration file (``python -m hantr_rl.sysid``'s ``servo.json``)."""
+CALIBRATION_VERSION = 1
+"""Its ``format_version``; a file of another version is refused."""
+_FITTED_SERVO_FIELDS = (
+    "compliance_margin",
+    "compliance_slope",
+    "punch",
+    "voltage",
+    "stall_torque",
+    "no_load_speed",
+)
+
+
+@dataclass(frozen=True)
+class ServoCalibration:
+    """What the servo identification fits: the torque law, the gearbox and the bus's delay.
+
+    The simulator's nominal servo is the datasheet's (:data:`DEFAULT_SERVO`, the joints'
+    ``ModelOptions`` friction and damping, no extra read delay); a calibration replaces it, and
+    domain randomisation is centred on it (``LocomotionConfig.servo_params``).
+
+    Attributes:
+        servo: the AX-12A law's parameters (floats).
+        group_torque_scale: per joint group (Coxa, Trochanter, Femur, Tibia) scale on the
+            stall torque [-]: loads, wear or inertia the model gets wrong per group.
+        joint_frictionloss: Coulomb friction of the gearbox at the output [N m] (MuJoCo's
+            joint ``frictionloss``).
+        joint_damping: viscous friction of the gearbox at the output [N m s / rad].
+        read_delay: delay of every position sample behind the bus schedule's wire model, in
+            the simulator's convention (``RandomizationConfig.read_delay``) [s].
+        read_jitter: standard deviation of that delay from cycle to cycle [s].
+    """
+
+    servo: ServoParams = DEFAULT_SERVO
+    group_torque_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    joint_frictionloss: float = 0.05
+    joint_damping: float = 0.02
+    read_delay: float = 0.0
+    read_jitter: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Validate on the host; messages say which value is out of range."""
+        scale = tuple(float(v) for v in self.group_torque_scale)
+        if len(scale) != spec.JOINTS_PER_LEG or not all(math.isfinite(v) and v > 0 for v in scale):
+            raise ValueError(f"group_torque_scale must be 4 positive numbers, got {scale}")
+        object.__setattr__(self, "group_torque_scale", scale)
+        for name in ("joint_frictionloss", "joint_damping", "read_jitter"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not math.isfinite(self.read_delay):
+            raise ValueError(f"read_delay must be finite, got {self.read_delay!r}")
+
+    def servo_params(self) -> ServoParams:
+        """The law's parameters with the group scales applied: stall torque (24,) if not 1."""
+        if all(v == 1.0 for v in self.group_torque_scale):
+            return self.servo
+        scale = np.tile(np.asarray(self.group_torque_scale), spec.NUM_LEGS)
+        return dataclasses.replace(self.servo, stall_torque=self.servo.stall_torque * scale)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain JSON (SI units, the law's registers in ticks and fractions as in ServoParams)."""
+        return {
+            "servo": {k: float(getattr(self.servo, k)) for k in _FITTED_SERVO_FIELDS},
+            "group_torque_scale": list(self.group_torque_scale),
+            "joint_frictionloss": self.joint_frictionloss,
+            "joint_damping": self.joint_damping,
+            "read_delay": self.read_delay,
+            "read_jitter": self.read_jitter,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> ServoCalibration:
+        """Inverse of :meth:`to_json`; raises ``ValueError`` naming a missing or bad entry."""
+        try:
+            servo = data["servo"]
+            unknown = sorted(set(servo) - set(_FITTED_SERVO_FIELDS))
+            if unknown:
+                raise ValueError(f"unknown servo fields {unknown}")
+            return cls(
+                servo=ServoParams(**{k: float(v) for k, v in servo.items()}),
+                group_torque_scale=tuple(float(v) for v in data["group_torque_scale"]),
+                joint_frictionloss=float(data["joint_frictionloss"]),
+                joint_damping=float(data["joint_damping"]),
+                read_delay=float(data["read_delay"]),
+                read_jitter=float(data["read_jitter"]),
+            )
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"malformed servo calibration: missing or bad {exc}") from exc
+
+
+def read_calibration(path: str | Path) -> ServoCalibration:
+    """The calibration in a ``python -m hantr_rl.sysid`` JSON file (its ``calibration`` entry).
+
+    Raises:
+        ValueError: the file is missing, not JSON, of another format or version, or malformed;
+            the message names the file and what to do.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(
+            f"{path}: no such servo calibration; fit one with python -m hantr_rl.sysid LOG.csv"
+            f" --out {path}"
+        ) from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable JSON servo calibration ({exc})") from exc
+    if not isinstance(data, dict) or data.get("format") != CALIBRATION_FORMAT:
+        raise ValueError(f"{path}: not a servo calibration (format {CALIBRATION_FORMAT!r})")
+    if data.get("format_version") != CALIBRATION_VERSION:
+        raise ValueError(
+            f"{path}: calibration format_version {data.get('format_version')!r}; this version"
+            f" reads {CALIBRATION_VERSION}: fit it again with python -m hantr_rl.sysid"
+        )
+    try:
+        return ServoCalibration.from_json(data["calibration"])
+    except (KeyError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from exc

@@ -46,7 +46,7 @@ from deploy import virtual_imu as vi
 from deploy import xbus
 from deploy.imu import quaternion_to_matrix
 from envs import hantr_model
-from envs.servo import DEFAULT_SERVO, ServoParams, servo_torque
+from envs.servo import DEFAULT_SERVO, ServoParams, read_calibration, servo_torque
 from hantr_rl import spec
 
 MAX_LAG: Final = 0.25
@@ -127,6 +127,8 @@ class MujocoBackend(vb.ServoBackend):
         if n > self.max_steps:
             self.lag += (n - self.max_steps) * self.timestep
             n = self.max_steps
+        if n == 0:  # less than a physics step: carried (the bus asks once per servo it reads)
+            return
         m, d, idx = self.model, self.data, self.idx
         reach = self._speed * self.timestep
         stall = self.servo.stall_torque * self.servo.voltage_scale
@@ -213,7 +215,7 @@ class VirtualRobot:
         imu: also serve a virtual MTi-30 reading the simulated torso (:attr:`imu`).
         imu_baud: the virtual MTi's serial speed [bit/s].
         **bus_options: :class:`deploy.virtual_bus.VirtualBus` arguments (baud, usb_latency,
-            faults, bulk_read, angle_limits, seed).
+            faults, bulk_read, angle_limits, seed, read_latency).
     """
 
     def __init__(
@@ -296,6 +298,22 @@ def build_parser() -> Any:
     ap.add_argument("--terrain", choices=hantr_model.TERRAINS, default="flat")
     ap.add_argument("--initial", choices=("sit", "home"), default="sit", help="starting keyframe")
     ap.add_argument("--pose-log", type=Path, default=None, help="CSV of the torso pose over time")
+    ap.add_argument(
+        "--stand", action="store_true", help="the torso on a stand, legs in the air (sysid)"
+    )
+    ap.add_argument(
+        "--servo-json",
+        type=Path,
+        default=None,
+        help="servos and joint friction from a calibration file (python -m hantr_rl.sysid's"
+        " format) instead of the datasheet's: e.g. the hidden truth of a sysid test",
+    )
+    ap.add_argument(
+        "--read-latency-ms",
+        type=float,
+        default=0.0,
+        help="the servos sample their position this long after a read arrives [ms]",
+    )
     return ap  # --imu (from the virtual bus's parser) serves an MTi reading the simulated torso
 
 
@@ -306,8 +324,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     faults = vb.faults_from_args(ap, args)
     if args.imu_attitude is not None:
         ap.error("--imu-attitude is the kinematic bus's: this MTi reads the simulated torso")
+    if not args.read_latency_ms >= 0:
+        ap.error(f"--read-latency-ms must be >= 0, got {args.read_latency_ms}")
+    servo: dict[str, Any] = {}
+    if args.servo_json is not None:
+        try:
+            cal = read_calibration(args.servo_json)
+        except ValueError as exc:
+            ap.error(str(exc))
+        servo = dict(
+            servo=cal.servo_params(),
+            joint_frictionloss=cal.joint_frictionloss,
+            joint_damping=cal.joint_damping,
+        )
     robot = VirtualRobot(
-        MujocoBackend(initial=args.initial, terrain=args.terrain),
+        MujocoBackend(initial=args.initial, terrain=args.terrain, stand=args.stand, **servo),
+        read_latency=args.read_latency_ms * 1e-3,
         imu=args.imu,
         bulk_read=not args.no_bulk_read,
         baud=args.baud,

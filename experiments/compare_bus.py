@@ -1,7 +1,7 @@
 """The benchmark's subset through the robot's runtime on the virtual bus: what survives the wire.
 
     python -m experiments.compare_bus [--bundle runs/<run>/bundle] [--repeats 3] [--seconds 10]
-        [--speed 0.15] [--out out/experiments/compare_bus]
+        [--speed 0.15] [--only learned,tripod] [--in-process] [--out out/experiments/compare_bus]
 
 For each controller (the tripod gait with Table 6 thresholds, the non-adaptive gait and, with
 ``--bundle``, the learned policy) it runs, ``--repeats`` times:
@@ -9,7 +9,11 @@ For each controller (the tripod gait with Table 6 thresholds, the non-adaptive g
 - the robot's own runtime (:class:`deploy.runtime.Runtime`: start-up, safety filter, read
   schedule, 50 Hz loop) over real Protocol 1.0 packets on a pseudo-terminal, against the MuJoCo
   HAntR behind :class:`envs.virtual_robot.VirtualRobot`, in real time, with wire time at 1 Mbps,
-  Return Delay 0 and a 1 ms USB adapter latency; the torso pose is sampled from the simulation;
+  Return Delay 0 and a 1 ms USB adapter latency. The virtual robot runs in its own process
+  (``python -m envs.virtual_robot``, its torso pose logged with ``--pose-log``; with ``--imu``
+  for a policy that observes the IMU, read through :class:`deploy.imu.Mti` as on the robot), as
+  the servos are their own hardware: in the runtime's process its physics and its 24 replies
+  took the interpreter from the loop, which then overran (``--in-process`` keeps the old way);
 - and the same controller on the batch simulator (:func:`experiments.compare.run_batch`, the
   nominal robot, no randomisation) where readings arrive with the environment's idealised
   latency;
@@ -25,12 +29,17 @@ import argparse
 import csv
 import dataclasses
 import io
+import json
 import math
+import signal
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,6 +52,8 @@ from envs.virtual_robot import MujocoBackend, VirtualRobot
 from experiments import _report, compare
 from hantr_rl import metrics
 
+_ROOT = Path(__file__).resolve().parents[1]
+"""The checkout, where ``python -m envs.virtual_robot`` runs."""
 SAMPLE_PERIOD = 0.05
 """Interval at which the torso pose of the virtual robot is sampled [s]."""
 FALL_UP = math.cos(math.radians(60.0))
@@ -74,25 +85,49 @@ class SimImu:
 
 @dataclass
 class BusRun:
-    """One runtime run on the virtual robot: sampled torso poses and the runtime's summary."""
+    """One runtime run on the virtual robot: sampled torso poses and the runtime's summary.
+
+    Attributes:
+        t: sample times from the loop's start [s] (n,).
+        pos: torso positions in the world (n, 3) [m].
+        up: vertical component of the torso's z axis (n,) [-].
+        summary: the runtime's :class:`deploy.runtime.RunSummary`.
+        lag: simulated time the virtual robot fell behind the wall clock [s].
+        loop_cycles: control cycles of the loop (ramps excluded).
+        loop_time: wall time of the loop [s].
+    """
 
     t: np.ndarray
     pos: np.ndarray
     up: np.ndarray
     summary: Any
     lag: float
+    loop_cycles: int = 0
+    loop_time: float = math.nan
+
+    @property
+    def mean_period(self) -> float:
+        """Mean control period the loop kept [s]: longer than the contract's when it overran."""
+        return self.loop_time / self.loop_cycles if self.loop_cycles else math.nan
 
 
-def _controller(name: str, speed: float, period: float, bundle: Any, robot: VirtualRobot) -> Any:
+def _controller(name: str, speed: float, period: float, bundle: Any, imu: Any) -> Any:
     if name == "learned":
         from deploy.controllers import PolicyController
 
-        return PolicyController(bundle, SimImu(robot) if bundle.contract.needs_imu else None)
+        return PolicyController(bundle, imu if bundle.contract.needs_imu else None)
     return TripodGaitController(compare.gait_params(name, speed, period, "runtime"))
 
 
-def run_on_bus(name: str, speed: float, seconds: float, bundle: Any = None) -> BusRun:
-    """Run controller ``name`` through the runtime on a fresh virtual robot for ``seconds``."""
+def run_on_bus(
+    name: str, speed: float, seconds: float, bundle: Any = None, *, in_process: bool = False
+) -> BusRun:
+    """Run controller ``name`` through the runtime on a fresh virtual robot for ``seconds``.
+
+    The virtual robot runs in its own process unless ``in_process``.
+    """
+    if not in_process:
+        return _run_on_robot_process(name, speed, seconds, bundle)
     robot = VirtualRobot(MujocoBackend(initial="sit"))
     path = robot.start()
     period = bundle.contract.control_period if name == "learned" else 0.02
@@ -110,14 +145,16 @@ def run_on_bus(name: str, speed: float, seconds: float, bundle: Any = None) -> B
     try:
         with Bus.open(path) as bus:
             rt = Runtime(
-                bus, _controller(name, speed, period, bundle, robot), cfg, out=lambda s: None
+                bus, _controller(name, speed, period, bundle, SimImu(robot)), cfg, out=_quiet
             )
             rt.startup()
             sampler = threading.Thread(target=sample, daemon=True)
             sampler.start()
+            before, t0 = rt.summary.cycles, time.monotonic()
             try:
                 rt.loop(seconds)
             finally:
+                loop_time, loop_cycles = time.monotonic() - t0, rt.summary.cycles - before
                 stop.set()
                 sampler.join()
                 rt.shutdown()
@@ -130,6 +167,68 @@ def run_on_bus(name: str, speed: float, seconds: float, bundle: Any = None) -> B
         up=np.array([s[2] for s in samples]),
         summary=rt.summary,
         lag=robot.backend.lag,
+        loop_cycles=loop_cycles,
+        loop_time=loop_time,
+    )
+
+
+def _quiet(_line: str) -> None:
+    """Status lines of the runtime, not wanted in the report."""
+
+
+def _run_on_robot_process(name: str, speed: float, seconds: float, bundle: Any) -> BusRun:
+    """:func:`run_on_bus` with ``python -m envs.virtual_robot`` in a child process."""
+    from deploy.imu import Mti
+
+    needs_imu = name == "learned" and bundle.contract.needs_imu
+    period = bundle.contract.control_period if name == "learned" else 0.02
+    cfg = RuntimeConfig(rate=1.0 / period, command=(speed, 0.0, 0.0))
+    with tempfile.TemporaryDirectory() as tmp:
+        pose_log = Path(tmp) / "pose.csv"
+        cmd = [sys.executable, "-m", "envs.virtual_robot", "--initial", "sit"]
+        cmd += ["--pose-log", str(pose_log)] + (["--imu"] if needs_imu else [])
+        child = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=_ROOT
+        )
+        imu = None
+        try:
+            path = child.stdout.readline().strip()  # its pose log's clock starts about now
+            t_child = time.monotonic()
+            if not path:
+                raise RuntimeError(f"the virtual robot did not start: {child.stderr.read()}")
+            if needs_imu:
+                imu = Mti.open(child.stdout.readline().strip())
+                imu.configure()
+            with Bus.open(path) as bus:
+                ctrl = _controller(name, speed, period, bundle, imu)
+                rt = Runtime(bus, ctrl, cfg, out=_quiet, imu=imu)
+                rt.startup()
+                before, t0 = rt.summary.cycles, time.monotonic()
+                try:
+                    rt.loop(seconds)
+                finally:
+                    loop_time, loop_cycles = time.monotonic() - t0, rt.summary.cycles - before
+                    rt.shutdown()
+        finally:
+            if imu is not None:
+                imu.close()
+            child.send_signal(signal.SIGINT)
+            _, err = child.communicate(timeout=30)
+        final = json.loads(err.strip().splitlines()[-1])
+        rows = np.loadtxt(pose_log, delimiter=",", skiprows=1, ndmin=2)
+    # Samples of the loop, on its clock: t, x, y, z, qw, qx, qy, qz.
+    t = rows[:, 0] - (t0 - t_child)
+    keep = (t >= 0.0) & (t <= loop_time)
+    t, rows = t[keep], rows[keep]
+    qx, qy = rows[:, 5], rows[:, 6]
+    return BusRun(
+        t=t,
+        pos=rows[:, 1:4],
+        up=1.0 - 2.0 * (qx * qx + qy * qy),
+        summary=rt.summary,
+        lag=float(final["lag"]),
+        loop_cycles=loop_cycles,
+        loop_time=loop_time,
     )
 
 
@@ -173,6 +272,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="walking time per run [s]")
     ap.add_argument("--warmup", type=float, default=1.0, help="ignored start of a run [s]")
     ap.add_argument("--speed", type=float, default=0.15, help="forward command [m/s]")
+    ap.add_argument("--only", help="comma-separated controllers (learned, tripod, non_adaptive)")
+    ap.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run the virtual robot in this process, as before (its threads take the loop's CPU)",
+    )
     ap.add_argument("--out", help="output folder (default out/experiments/compare_bus)")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = ap.parse_args(argv)
@@ -185,11 +290,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         bundle = load_bundle(args.bundle, backend="numpy")
         names.insert(0, "learned")
+    if args.only:
+        wanted = args.only.split(",")
+        if not set(wanted) <= set(names):
+            ap.error(f"--only takes some of {', '.join(names)} (learned needs --bundle)")
+        names = [n for n in names if n in wanted]
     out = _report.out_dir("compare_bus", args.out)
     rows, csv_rows = [], []
     for name in names:
         sim = sim_metrics(name, args.speed, args.seconds, args.warmup, bundle, args.repeats)
-        runs = [run_on_bus(name, args.speed, args.seconds, bundle) for _ in range(args.repeats)]
+        runs = [
+            run_on_bus(name, args.speed, args.seconds, bundle, in_process=args.in_process)
+            for _ in range(args.repeats)
+        ]
         bus = [bus_metrics(r, args.warmup) for r in runs]
         cells = {}
         for key in ("speed", "height_std", "falls"):
@@ -205,6 +318,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             + [f"{c[0].mean * c[2]:.3g} / {c[1].mean * c[2]:.3g}" for c in cells.values()]
             + [
                 f"{1e3 * np.mean([s.mean_compute_s for s in summ]):.2f}",
+                f"{1e3 * np.mean([r.mean_period for r in runs]):.1f}",
                 f"{1e3 * max(s.max_cycle_s for s in summ):.0f}",
                 f"{np.mean([s.overruns / max(1, s.cycles) for s in summ]):.1%}",
                 f"{sum(s.holds for s in summ)}",
@@ -220,6 +334,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "height std [mm] sim / bus",
         "falls sim / bus",
         "compute [ms]",
+        "period [ms]",
         "max cycle [ms]",
         "overruns",
         "holds",
@@ -234,6 +349,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{args.warmup:g} s. *sim*: the batch simulator, nominal robot (mean of {args.repeats} "
         "seeds); *bus*: the robot's runtime over Protocol 1.0 on the MuJoCo virtual robot "
         "(mean of the runs). Compute: the runtime's controller and safety time per cycle; "
+        "period: the loop's mean control period (the contract's, unless cycles overran: the "
+        "gait and the policy advance once a cycle, so a longer period walks slower); "
         "max cycle: the longest control cycle, bus included; sim lag: simulated time the "
         "virtual robot fell behind the wall clock (CPU overload).\n\n"
         + _report.markdown_table(header, rows)

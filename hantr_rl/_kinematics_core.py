@@ -102,7 +102,16 @@ def _materialise(xp: Any, a: Any, like: Any) -> Any:
     """Turn a folded Python constant or a broadcastable array into one shaped like ``like``."""
     if isinstance(a, float):
         return xp.full(like.shape, a, dtype=like.dtype)
-    return xp.broadcast_to(a, like.shape)
+    return _broadcast(xp, a, like.shape)
+
+
+def _broadcast(xp: Any, a: Any, shape: tuple) -> Any:
+    """``xp.broadcast_to(a, shape)``, skipped where ``a`` has the shape already.
+
+    The same array either way (jax.numpy returns ``a`` itself then), but numpy's broadcast_to
+    costs microseconds of Python on the robot's six-leg arrays, a dozen times an IKT.
+    """
+    return a if xp.shape(a) == tuple(shape) else xp.broadcast_to(a, shape)
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,7 +141,7 @@ def _leg_cs(xp: Any, leg: Any, dtype: Any) -> tuple[Any, Any]:
         return _LEG_COS[leg], _LEG_SIN[leg]
     leg = xp.asarray(leg)
     if xp.__name__ == "numpy":
-        return xp.asarray(_LEG_COS, dtype=dtype)[leg], xp.asarray(_LEG_SIN, dtype=dtype)[leg]
+        return _numpy_leg_constants(xp, leg, dtype)[:2]
     # Under XLA a chain of selects over six constants is about 4x faster than a gather.
     c = xp.full(leg.shape, _LEG_COS[0], dtype=dtype)
     s = xp.full(leg.shape, _LEG_SIN[0], dtype=dtype)
@@ -341,18 +350,22 @@ def leg_ikt(xp: Any, c: Any, o: Any, leg: Any, *, reach_under: bool = True) -> t
     c = xp.asarray(c)
     o = xp.asarray(o)
     dtype = xp.result_type(c.dtype, o.dtype, xp.float32)
-    c = c.astype(dtype)
-    o = o.astype(dtype)
+    c = c if c.dtype == dtype else c.astype(dtype)
+    o = o if o.dtype == dtype else o.astype(dtype)
     shape = xp.broadcast_shapes(c.shape[:-1], o.shape[:-1], xp.shape(leg))
-    c = xp.broadcast_to(c, shape + (3,))
-    o = xp.broadcast_to(o, shape + (3,))
+    c = _broadcast(xp, c, shape + (3,))
+    o = _broadcast(xp, o, shape + (3,))
     f, t = spec.FEMUR_LENGTH, spec.TIBIA_LENGTH
     sin_guard = math.sin(spec.IKT_MIN_PLANE_ANGLE)
 
     finite = xp.all(xp.isfinite(c), axis=-1) & xp.all(xp.isfinite(o), axis=-1)
     # Stand-in target: straight out and down, o = -z, valid for every leg.
-    c0 = _materialise_vec(xp, j0_origin(xp, leg, dtype), shape, dtype)
-    cs = xp.where(finite[..., None], c, c0 + _reachable_offset(xp, leg, dtype, shape))
+    if xp.__name__ == "numpy" and not isinstance(leg, int):  # constants of the legs, kept
+        _, _, c0, stand_in = _numpy_leg_constants(xp, xp.asarray(leg), dtype, shape)
+        cs = xp.where(finite[..., None], c, stand_in)
+    else:  # XLA folds them
+        c0 = _materialise_vec(xp, j0_origin(xp, leg, dtype), shape, dtype)
+        cs = xp.where(finite[..., None], c, c0 + _reachable_offset(xp, leg, dtype, shape))
     os_ = xp.where(finite[..., None], o, xp.asarray([0.0, 0.0, -1.0], dtype))
 
     # Work in J0 coordinates from here on.
@@ -451,7 +464,45 @@ def leg_ikt(xp: Any, c: Any, o: Any, leg: Any, *, reach_under: bool = True) -> t
 
 
 def _materialise_vec(xp: Any, p: tuple[Any, Any, Any], shape: tuple, dtype: Any) -> Any:
-    return xp.stack([xp.broadcast_to(xp.asarray(a, dtype=dtype), shape) for a in p], axis=-1)
+    return xp.stack([_broadcast(xp, xp.asarray(a, dtype=dtype), shape) for a in p], axis=-1)
+
+
+_NUMPY_LEG_CONSTANTS: dict[tuple, tuple[Any, ...]] = {}
+_NUMPY_LEG_CONSTANTS_MAX = 64  # distinct (legs, dtype, shape) kept; a robot uses a handful
+_NUMPY_LEG_CONSTANTS_SIZE = 4096  # largest leg array and shape kept: batches are not cached
+
+
+def _numpy_leg_constants(np_: Any, leg: Any, dtype: Any, shape: tuple = ()) -> tuple[Any, ...]:
+    """Per-leg constants for numpy, computed once and kept read-only.
+
+    Cos and sin of each leg's azimuth (``leg``'s shape) and, for a ``shape``, J0's origin and
+    the IKT's stand-in target (``shape + (3,)``; None for ``shape`` ()). The robot's controllers
+    call the kinematics with the same six legs every cycle, and building these tables anew cost
+    a fifth of an IKT.
+    """
+    dt = np_.dtype(dtype)
+    small = leg.size <= _NUMPY_LEG_CONSTANTS_SIZE and math.prod(shape) <= _NUMPY_LEG_CONSTANTS_SIZE
+    key = (leg.shape, leg.tobytes(), leg.dtype.str, dt.str, tuple(shape)) if small else None
+    hit = _NUMPY_LEG_CONSTANTS.get(key) if small else None
+    if hit is not None:
+        return hit
+    cl = np_.asarray(_LEG_COS, dtype=dt)[leg]
+    sl = np_.asarray(_LEG_SIN, dtype=dt)[leg]
+    c0 = stand_in = None
+    if shape:
+        c0 = _materialise_vec(np_, j0_origin(np_, leg, dt), tuple(shape), dt)
+        stand_in = c0 + _reachable_offset(np_, leg, dt, tuple(shape))
+    out = tuple(None if a is None else _read_only(a) for a in (cl, sl, c0, stand_in))
+    if small:
+        if len(_NUMPY_LEG_CONSTANTS) >= _NUMPY_LEG_CONSTANTS_MAX:
+            _NUMPY_LEG_CONSTANTS.clear()
+        _NUMPY_LEG_CONSTANTS[key] = out
+    return out
+
+
+def _read_only(a: Any) -> Any:
+    a.setflags(write=False)
+    return a
 
 
 def _reachable_offset(xp: Any, leg: Any, dtype: Any, shape: tuple) -> Any:

@@ -414,3 +414,52 @@ def test_serial_port_sees_no_echo(bus: Bus) -> None:
     port.write(p.write_packet(p.BROADCAST_ID, p.LED.address, b"\x01"))
     port.timeout = 0.02
     assert port.read(64) == b""
+
+
+class RampBackend(RecordingBackend):
+    """Every joint turning at :data:`RAMP_RATE` on an exact clock: its reading says when."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.t = 0.0
+
+    @property
+    def num_servos(self) -> int:
+        return spec.NUM_JOINTS
+
+    def step(self, dt: float) -> None:
+        self.t += dt
+
+    def present(self, index: int) -> PresentState:
+        angle = RAMP_RATE * (self.t - self.t0)
+        return PresentState(angle, RAMP_RATE, 0.0, 25.0, 12.0)
+
+    t0 = 0.0
+
+
+RAMP_RATE = 20.0
+"""[rad/s]: 3.9 ticks a millisecond, so a reading places its sample within a quarter ms."""
+
+
+def test_bulk_read_samples_each_servo_at_its_own_turn() -> None:
+    """Servo k of a BULK_READ samples when its reply starts, as deploy.schedule models it.
+
+    After the servos before it: each one's Return Delay Time and reply. Sampled all at the
+    instruction's arrival (as before), every servo read the same angle.
+    """
+    backend = RampBackend()
+    with VirtualBus(backend=backend) as vb, Bus.open(vb.path, timeout_margin=MARGIN) as bus:
+        bus.set_return_delay(0.0)
+        length = p.PRESENT_POSITION.size
+        requests = [(i, p.PRESENT_POSITION.address, length) for i in spec.SERVO_IDS]
+        for _ in range(3):  # the ramp restarts just before each instruction: readings stay small
+            with vb.lock:
+                backend.t0 = backend.t
+            replies = bus.bulk_read(requests)
+            ticks = [p.PRESENT_POSITION.decode(replies[i]) for i in spec.SERVO_IDS]
+            step = p.WireTiming(vb.baud, 0.0, 0.0).wire_time(p.packet_size(length))
+            expected = [RAMP_RATE * k * step / spec.AX12_RAD_PER_TICK for k in range(24)]
+            seen = [t - ticks[0] for t in ticks]
+            # Each reading rounds to a tick, and the first sample's own instant is unknown.
+            assert max(abs(a - b) for a, b in zip(seen, expected, strict=True)) <= 1.0 + 1e-9
+            assert seen[-1] >= 0.9 * expected[-1]  # 23 replies of 0.08 ms: 7 ticks

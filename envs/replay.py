@@ -1,0 +1,323 @@
+"""A robot's log replayed in the simulator: HAntR on its stand, many candidate servos at once.
+
+The servo identification (:mod:`envs.sysid`) asks one question many times: *had the servos
+these parameters, what positions would the robot have read?* :class:`StandReplay` answers it for
+a batch of candidates at once on MuJoCo's thread-pooled C stepper (``mujoco.batch``), over
+segments of the log: each segment starts from the logged positions of its first cycle, replays
+the logged goals at their logged instants with the AX-12A torque law
+(:func:`envs.servo.servo_torque`) before every physics step, and returns each servo's position
+at each logged sample instant.
+
+When, within a cycle, a goal took effect and a position was sampled is the bus schedule's
+(:mod:`deploy.schedule`), anchored on each cycle's own logged timing (:func:`log_timing`):
+under ``runtime``, every position is sampled at its servo's turn of the BULK_READ that starts
+the cycle and the goals take effect when the cycle's SYNC_WRITE has left the host (``t +
+cycle_s``); under ``thesis``, each servo's goal takes effect at its slot after the decision and
+is read back at its slot's READ. A read delay (fitted) moves every sample; it is applied to the
+recorded trajectory, so changing it needs no new simulation (and its derivative is the
+trajectory's slope).
+
+Segments of one length run in lockstep; the torso is welded to its stand
+(``ModelOptions.stand``), so nothing but the legs moves and segments are independent.
+
+Lives in ``envs/`` because it imports mujoco.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Final
+
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from deploy.runlog import RunLog
+from deploy.schedule import BusSchedule, runtime_schedule, thesis_schedule
+from envs import hantr_model
+from envs.servo import ServoParams, servo_torque
+from hantr_rl import spec
+
+MAX_READ_DELAY: Final = 0.015
+"""Largest read delay a replay is simulated far enough for [s]."""
+
+
+@dataclass(frozen=True)
+class LogTiming:
+    """When each logged goal took effect and each logged position was sampled.
+
+    Attributes:
+        write: instant goal ``k`` of servo ``i`` took effect (N, 24) [s], the log's clock.
+        sample: instant the position in row ``k`` was sampled, at zero read delay (N, 24) [s];
+            NaN where the row holds no position of its own (the thesis loop's first row).
+    """
+
+    write: np.ndarray
+    sample: np.ndarray
+
+
+def schedule_for(name: str, period: float, *, bulk_read: bool = True) -> BusSchedule:
+    """The bus schedule a log was recorded under, at the log's control ``period`` [s]."""
+    if name == "runtime":
+        return runtime_schedule(period, bulk=bulk_read)
+    if name == "thesis":
+        return thesis_schedule(period)
+    raise ValueError(f"bus schedule must be 'runtime' or 'thesis', got {name!r}")
+
+
+def log_timing(log: RunLog, schedule: BusSchedule) -> LogTiming:
+    """The instants of ``log``'s goals and samples under ``schedule`` (see the module docstring).
+
+    Within a cycle the schedule's own offsets place each servo; the cycle's logged start,
+    compute and write times anchor them, so a cycle the operating system stretched is replayed
+    as it happened.
+    """
+    n = log.rows
+    if schedule.name == "runtime":
+        turn = schedule.read - schedule.read.min()  # each servo's turn in the cycle's read
+        sample = log.t[:, None] + turn[None, :]
+        write = np.repeat((log.t + log.cycle_s)[:, None], spec.NUM_JOINTS, axis=1)
+    elif schedule.name == "thesis":
+        decision = log.t + log.compute_s
+        write = decision[:, None] + schedule.write[None, :]
+        sample = np.full((n, spec.NUM_JOINTS), np.nan)
+        sample[1:] = decision[:-1, None] + schedule.read[None, :]  # read in the cycle before
+    else:
+        raise ValueError(f"no log timing for bus schedule {schedule.name!r}")
+    return LogTiming(write=write, sample=sample)
+
+
+def usable_rows(log: RunLog, timing: LogTiming) -> np.ndarray:
+    """Rows whose every servo answered and was sampled (N,) bool."""
+    ok = np.all(np.isfinite(log.present), axis=1) & (log.fresh >= spec.NUM_JOINTS)
+    return ok & np.all(np.isfinite(timing.sample), axis=1)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Consecutive usable rows ``first..last`` of log ``log``.
+
+    The first ``burn_in`` rows are not compared: the initial velocity is only estimated.
+    """
+
+    log: int
+    first: int
+    last: int
+    burn_in: int
+
+    @property
+    def compared(self) -> slice:
+        """The compared rows."""
+        return slice(self.first + self.burn_in, self.last + 1)
+
+
+def plan_segments(
+    logs: Sequence[RunLog],
+    timings: Sequence[LogTiming],
+    *,
+    seconds: float,
+    burn_in: float,
+) -> list[Segment]:
+    """Cut every log's runs of usable rows into segments of about ``seconds`` [s].
+
+    Runs shorter than a segment are dropped; ``burn_in`` [s] of each is not compared.
+    """
+    out = []
+    for j, (log, timing) in enumerate(zip(logs, timings, strict=True)):
+        ok = usable_rows(log, timing)
+        ok[0] = False  # the first row has no row before it to estimate the velocity from
+        rows = max(2, int(round(seconds / log.period)))
+        skip = int(round(burn_in / log.period))
+        k = 0
+        while k < log.rows:
+            if not ok[k]:
+                k += 1
+                continue
+            end = k
+            while end + 1 < log.rows and ok[end + 1] and end + 1 - k < rows:
+                end += 1
+            if end - k + 1 == rows and end + 1 < log.rows:
+                out.append(Segment(log=j, first=k, last=end, burn_in=skip))
+            k = end + 1
+    return out
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One set of simulated servo and joint parameters.
+
+    Attributes:
+        servo: the torque law's parameters; floats, or (24,) arrays per servo.
+        frictionloss: gearbox Coulomb friction at every joint [N m].
+        damping: gearbox viscous friction at every joint [N m s / rad].
+    """
+
+    servo: ServoParams
+    frictionloss: float
+    damping: float
+
+
+@dataclass(frozen=True)
+class Replayed:
+    """Simulated readings of the compared rows, per candidate.
+
+    Attributes:
+        reading: (C, M, 24) [rad], M the compared rows of every segment, in segment order.
+        slope: d reading / d read delay, (C, M, 24) [rad/s].
+        logged: the logged positions of those rows (M, 24) [rad].
+        segment_of: the segment of each compared row (M,) int.
+    """
+
+    reading: np.ndarray
+    slope: np.ndarray
+    logged: np.ndarray
+    segment_of: np.ndarray
+
+
+def _stacked(candidates: Sequence[Candidate]) -> ServoParams:
+    """The candidates' servo parameters as (C, 1, 24) arrays: one row per candidate."""
+    fields = {}
+    for f in dataclasses.fields(ServoParams):
+        rows = [np.broadcast_to(getattr(x.servo, f.name), (spec.NUM_JOINTS,)) for x in candidates]
+        fields[f.name] = np.stack(rows)[:, None, :]
+    return ServoParams(**fields)
+
+
+class StandReplay:
+    """Replays ``segments`` of ``logs`` on the stand model for batches of candidates.
+
+    Args:
+        logs: the logs.
+        timings: their :func:`log_timing`.
+        segments: the segments to replay.
+        nthread: threads of the batch stepper (0: all CPUs).
+        **model_options: more :class:`envs.hantr_model.ModelOptions` (payload, timestep...).
+    """
+
+    def __init__(
+        self,
+        logs: Sequence[RunLog],
+        timings: Sequence[LogTiming],
+        segments: Sequence[Segment],
+        *,
+        nthread: int = 0,
+        **model_options: object,
+    ) -> None:
+        if not segments:
+            raise ValueError("no segments to replay")
+        self.model = hantr_model.make_mj_model(stand=True, **model_options)
+        # Nothing touches the legs on the stand and the replay reads no sensor.
+        self.model.opt.disableflags |= int(
+            mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_SENSOR
+        )
+        self.idx = hantr_model.model_indices(self.model)
+        self.dt = float(self.model.opt.timestep)
+        self.nthread = nthread
+        self.segments = tuple(segments)
+        key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, hantr_model.KEY_HOME)
+        self._qpos0 = np.array(self.model.key_qpos[key])
+        self._batches: dict[int, mujoco.batch.Batch] = {}
+        self._prepare(logs, timings)
+
+    def _prepare(self, logs: Sequence[RunLog], timings: Sequence[LogTiming]) -> None:
+        """Per segment: start time, initial state, the goal of every step, the sample grid."""
+        dt, segs = self.dt, self.segments
+        starts, q0, qd0, spans = [], [], [], []
+        for s in segs:
+            log, tm = logs[s.log], timings[s.log]
+            t0 = float(np.min(tm.sample[s.first]))
+            starts.append(t0)
+            q0.append(log.present[s.first])
+            k0, k1 = s.first - 1, s.first + 1
+            v = (log.present[k1] - log.present[k0]) / (log.t[k1] - log.t[k0])
+            qd0.append(np.clip(v, -spec.AX12_NO_LOAD_SPEED, spec.AX12_NO_LOAD_SPEED))
+            spans.append(float(np.max(tm.sample[s.last])) + MAX_READ_DELAY - t0)
+        self.steps = int(np.ceil(max(spans) / dt)) + 1
+        self._start = np.array(starts)
+        self._q0, self._qd0 = np.array(q0), np.array(qd0)
+        grid = self._start[:, None] + dt * np.arange(self.steps)[None, :]  # (S, steps) [s]
+        goals = np.empty((self.steps, len(segs), spec.NUM_JOINTS))
+        sample, logged, owner = [], [], []
+        for j, s in enumerate(segs):
+            log, tm = logs[s.log], timings[s.log]
+            rows = np.arange(s.first - 1, s.last + 1)  # the goal in force at the start, then on
+            for i in spec.SERVO_IDS:
+                # A goal acts from the physics step nearest its write, as deploy.schedule's
+                # sim_timing rounds; rows after the segment keep its last goal.
+                written = np.searchsorted(tm.write[rows[1:], i], grid[j] + 0.5 * dt, "right")
+                goals[:, j, i] = log.goal[rows[written], i]
+            cmp = s.compared
+            sample.append(tm.sample[cmp] - self._start[j])
+            logged.append(log.present[cmp])
+            owner.append(np.full(len(log.t[cmp]), j))
+        self._goals = goals
+        self._sample = np.concatenate(sample)  # (M, 24) [s] from the segment's start
+        self._owner = np.concatenate(owner)  # (M,)
+        self.logged = np.concatenate(logged)  # (M, 24) [rad]
+
+    @property
+    def segment_of(self) -> np.ndarray:
+        """The segment of each compared row (M,) int."""
+        return self._owner
+
+    @property
+    def compared_rows(self) -> int:
+        """Compared rows M over every segment."""
+        return int(self._owner.size)
+
+    def _batch(self, n: int) -> mujoco.batch.Batch:
+        if n not in self._batches:
+            self._batches[n] = mujoco.batch.Batch(self.model, n, nthread=self.nthread)
+        return self._batches[n]
+
+    def trajectories(self, candidates: Sequence[Candidate]) -> np.ndarray:
+        """Joint angles at every physics step, (C, S, steps, 24) [rad]."""
+        c, s = len(candidates), len(self.segments)
+        batch = self._batch(c * s)
+        idx = self.idx
+        dofs = np.asarray(idx.dof_adr)
+        fl, dm = batch.expand("dof_frictionloss"), batch.expand("dof_damping")
+        for k, cand in enumerate(candidates):
+            fl[k * s : (k + 1) * s, dofs] = cand.frictionloss
+            dm[k * s : (k + 1) * s, dofs] = cand.damping
+        batch.set_const()
+        params = _stacked(candidates)
+        qpos, qvel, ctrl = batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
+        batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
+        qpos[:] = self._qpos0
+        qpos[:, idx.qpos_adr] = np.tile(self._q0, (c, 1))
+        qvel[:] = 0.0
+        qvel[:, dofs] = np.tile(self._qd0, (c, 1))
+        ctrl[:] = 0.0
+        batch.forward()
+        out = np.empty((self.steps, c, s, spec.NUM_JOINTS))
+        qadr, act = np.asarray(idx.qpos_adr), np.asarray(idx.actuator_id)
+        out[0] = qpos[:, qadr].reshape(c, s, -1)
+        for n in range(self.steps - 1):
+            q = qpos[:, qadr].reshape(c, s, -1)
+            qd = qvel[:, dofs].reshape(c, s, -1)
+            tau = servo_torque(self._goals[n][None], q, qd, params)
+            ctrl[:, act] = tau.reshape(c * s, -1)
+            batch.step()
+            out[n + 1] = qpos[:, qadr].reshape(c, s, -1)
+        return np.moveaxis(out, 0, 2)
+
+    def replay(self, candidates: Sequence[Candidate], read_delay: np.ndarray) -> Replayed:
+        """Readings of the compared rows for each candidate at its ``read_delay`` (C,) [s]."""
+        traj = self.trajectories(candidates)  # (C, S, steps, 24)
+        delay = np.asarray(read_delay, dtype=float).reshape(-1, 1, 1)
+        pos = np.clip((self._sample[None] + delay) / self.dt, 0.0, self.steps - 1.000001)
+        lo = np.floor(pos).astype(np.int64)
+        w = pos - lo
+        c = np.arange(len(candidates))[:, None, None]
+        seg = self._owner[None, :, None]
+        servo = np.arange(spec.NUM_JOINTS)[None, None, :]
+        a, b = traj[c, seg, lo, servo], traj[c, seg, lo + 1, servo]
+        return Replayed(
+            reading=a + w * (b - a),
+            slope=(b - a) / self.dt,
+            logged=self.logged,
+            segment_of=self._owner,
+        )

@@ -1,0 +1,267 @@
+"""Servo identification: logs refused with reasons, the routine inside the limits, the truth.
+
+The truth test records a short ``hantr-deploy --sysid``-style log through the real runtime over
+the pty of the MuJoCo virtual robot on its stand, whose servos are hidden off the datasheet
+(:data:`TRUTH`: compliance slope 48, 10.5 V, 30 % more gearbox friction, 4 ms more read
+latency), and fits it. The full-size measurement (60 s logs, every parameter) is
+``benchmarks/bench_sysid.py``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+import pytest
+
+from deploy.bus import Bus
+from deploy.csvlog import CsvLog
+from deploy.runlog import LogError, check_motion, read_log
+from deploy.runtime import Runtime, RuntimeConfig
+from deploy.sysid import LIMIT_MARGIN, SysidController, SysidProfile
+from envs.servo import ServoCalibration, ServoParams, read_calibration
+from envs.sysid import FitError, SysidConfig, identify
+from envs.sysid_report import report, write_json
+from envs.virtual_robot import MujocoBackend, VirtualRobot
+from hantr_rl import spec
+from hantr_rl import sysid as cli
+
+TRUTH: Final = ServoCalibration(
+    servo=ServoParams(compliance_slope=48.0, voltage=10.5),
+    joint_frictionloss=0.05 * 1.3,
+    joint_damping=0.02 * 1.3,
+)
+"""The virtual robot's hidden servos (the datasheet's model otherwise)."""
+TRUTH_LATENCY: Final = 0.004
+"""The virtual bus's hidden extra read latency [s]."""
+SHORT: Final = SysidProfile(
+    groups=(spec.FEMUR, spec.TIBIA),
+    steps=(1.0, -1.0, 0.5, 0.0),
+    step_time=0.4,
+    chirp_time=2.5,
+    chirp_end=2.0,
+    settle=0.3,
+)
+"""A routine of 9 s: Femurs, then Tibias."""
+PARAM_TOLERANCE: Final = 0.1
+"""Relative error allowed on the compliance slope and the supply voltage, the issue's target."""
+
+
+def _write_log(path: Path, goals: np.ndarray, *, period: float = 0.02) -> None:
+    """A log of ``goals`` (N, 24) [rad] with presents equal to the goals, via the real writer."""
+    from deploy.feedback import Reading
+
+    log = CsvLog(path)
+    for k, g in enumerate(goals):
+        n = spec.NUM_JOINTS
+        reading = Reading(
+            t=k * period,
+            present_ticks=spec.rad_to_ticks(g),
+            velocity=np.zeros(n),
+            load=np.zeros(n),
+            temperature=np.full(n, 30.0),
+            voltage=np.full(n, 11.1),
+            fresh=np.ones(n, bool),
+            age=np.zeros(n),
+            allowance=np.zeros(n),
+        )
+        log.row(
+            t=100.0 + k * period,
+            phase="run",
+            cycle=k,
+            cycle_s=0.006,
+            compute_s=0.001,
+            bus_s=0.005,
+            overruns=0,
+            action="run",
+            goal=g,
+            reading=reading,
+        )
+    log.close()
+
+
+def _rewrite(src: Path, dst: Path, edit) -> Path:
+    rows = list(csv.reader(src.open()))
+    dst.write_text("\n".join(",".join(r) for r in edit(rows)) + "\n")
+    return dst
+
+
+@pytest.fixture
+def good_log(tmp_path: Path) -> Path:
+    t = np.arange(200)[:, None] * 0.02
+    goals = 0.3 * np.sin(2 * math.pi * 0.5 * t) * np.ones((1, spec.NUM_JOINTS))
+    path = tmp_path / "good.csv"
+    _write_log(path, goals)
+    return path
+
+
+def test_a_log_reads_back_in_si_units(good_log: Path) -> None:
+    log = read_log(good_log)
+    assert log.rows == 200 and log.goal.shape == (200, 24)
+    assert log.period == pytest.approx(0.02)
+    # present = goal rounded to whole ticks, logged to 5 decimals
+    assert np.max(np.abs(log.present - log.goal)) <= 0.5 * spec.AX12_RAD_PER_TICK + 1e-5
+    check_motion(log, min_span=math.radians(10), min_moving=0.2)
+
+
+def test_bad_logs_say_what_is_wrong(good_log: Path, tmp_path: Path) -> None:
+    def drop(name: str):
+        def edit(rows):
+            k = rows[0].index(name)
+            return [r[:k] + r[k + 1 :] for r in rows]
+
+        return edit
+
+    missing = _rewrite(good_log, tmp_path / "m.csv", drop("present_7"))
+    with pytest.raises(LogError, match="missing columns present_7"):
+        read_log(missing)
+    no_time = _rewrite(good_log, tmp_path / "c.csv", drop("cycle_s"))
+    with pytest.raises(LogError, match="missing columns cycle_s"):
+        read_log(no_time)
+
+    def swap(rows):
+        rows[50], rows[51] = rows[51], rows[50]
+        return rows
+
+    with pytest.raises(LogError, match="line 52: time goes from 101.0000 s to 100.9800 s"):
+        read_log(_rewrite(good_log, tmp_path / "t.csv", swap))
+
+    def extra_servo(rows):
+        return [r + (["goal_24"] if i == 0 else ["0.0"]) for i, r in enumerate(rows)]
+
+    with pytest.raises(LogError, match="another robot.*beyond HAntR's: \\[24\\]"):
+        read_log(_rewrite(good_log, tmp_path / "x.csv", extra_servo))
+    with pytest.raises(LogError, match="2 control cycles"):
+        read_log(_rewrite(good_log, tmp_path / "s.csv", lambda rows: rows[:3]))
+    still = tmp_path / "still.csv"
+    _write_log(still, np.zeros((200, spec.NUM_JOINTS)))
+    with pytest.raises(LogError, match="too little motion.*coxa, trochanter, femur, tibia"):
+        identify([read_log(still)])
+
+
+def test_the_routine_stays_inside_the_limits_and_moves_every_group() -> None:
+    ctl = SysidController()
+    lo, hi = ctl.bounds
+    t = np.arange(0.0, ctl.profile.duration + 1.0, 0.02)
+    goals = np.array([ctl.goal(x) for x in t])
+    assert np.all(goals >= lo) and np.all(goals <= hi)
+    from deploy.safety import SafetyLimits
+
+    assert np.allclose(lo, SafetyLimits().lower + LIMIT_MARGIN)
+    span = (goals.max(axis=0) - goals.min(axis=0)).reshape(6, 4)
+    assert np.allclose(span, 2.0 * np.array(ctl.profile.amplitude), rtol=0.02)
+    assert np.array_equal(goals[-1], ctl.home)  # home again once the routine is over
+    # A narrow limit clips, never crosses.
+    narrow = SafetyLimits(upper=np.full(24, 0.2))
+    clipped = np.array([SysidController(limits=narrow).goal(x) for x in t])
+    assert clipped.max() <= 0.2 - LIMIT_MARGIN + 1e-12
+
+
+def test_a_calibration_round_trips_and_trains(tmp_path: Path) -> None:
+    from envs.locomotion import Locomotion
+    from hantr_rl.config import ConfigError
+    from hantr_rl.training.config import load_config
+
+    path = tmp_path / "servo.json"
+    doc = {"format": "hantr-servo-calibration", "format_version": 1, "calibration": None}
+    cal = ServoCalibration(
+        servo=ServoParams(compliance_slope=40.0, voltage=10.5),
+        joint_frictionloss=0.07,
+        read_delay=0.003,
+    )
+    doc["calibration"] = cal.to_json()
+    path.write_text(json.dumps(doc))
+    assert read_calibration(path) == cal
+    with pytest.raises(ConfigError, match="no such servo calibration"):
+        load_config(None, [f"env.servo_params={tmp_path / 'absent.json'}"])
+    cfg = load_config(None, [f"env.servo_params={path}"])
+    task = Locomotion(cfg.env)
+    assert task.servo_base.compliance_slope == 40.0
+    assert task.mj_model.dof_frictionloss[task.idx.dof_adr[0]] == pytest.approx(0.07)
+    r = cfg.env.randomization
+    lo, hi = task._voltage_range
+    assert (lo + hi) / 2 == pytest.approx(10.5) and hi - lo == pytest.approx(
+        np.ptp(r.supply_voltage)
+    )
+    lo, hi = task._read_delay_range
+    assert (lo + hi) / 2 == pytest.approx(0.003) and hi - lo == pytest.approx(np.ptp(r.read_delay))
+
+
+def _record(tmp_path: Path, hidden: bool) -> Path:
+    servo = {}
+    if hidden:
+        servo = dict(
+            servo=TRUTH.servo,
+            joint_frictionloss=TRUTH.joint_frictionloss,
+            joint_damping=TRUTH.joint_damping,
+        )
+    robot = VirtualRobot(
+        MujocoBackend(initial="home", stand=True, **servo),
+        read_latency=TRUTH_LATENCY if hidden else 0.0,
+    )
+    path = tmp_path / "sysid.csv"
+    ctl = SysidController(SHORT)
+    with robot, Bus.open(robot.bus.path) as bus:
+        rt = Runtime(bus, ctl, RuntimeConfig(home_ramp_time=0.2), log=CsvLog(path))
+        rt.startup()
+        rt.loop(SHORT.duration)
+        rt.request_stop()
+        rt.request_stop()  # torque off without the sit ramp
+        rt.shutdown()
+        rt.log.close()
+    return path
+
+
+@pytest.mark.realtime
+def test_the_fit_recovers_the_hidden_servo_of_the_virtual_robot(tmp_path: Path) -> None:
+    log = read_log(_record(tmp_path, hidden=True))
+    config = SysidConfig(
+        segment_seconds=1.5,
+        burn_in=0.2,
+        heldout_every=3,
+        fixed=("compliance_margin", "punch", "joint_damping"),
+    )
+    fit = identify([log], config, progress=lambda s: None)
+    assert fit.values["compliance_slope"] == pytest.approx(48.0, rel=PARAM_TOLERANCE)
+    assert fit.values["voltage"] == pytest.approx(10.5, rel=PARAM_TOLERANCE)
+    # The read latency is not asserted here: in one process the bus thread shares the GIL with
+    # the runtime, and on a loaded machine its sample instants drift by milliseconds
+    # (benchmarks/bench_sysid.py measures it with the robot in its own process).
+    held = fit.rms["heldout"]
+    assert held["fitted"] <= 0.5 * held["nominal"]
+
+    # The CLI: a converged fit writes the JSON and the plot; one that does not writes nothing.
+    out = tmp_path / "servo.json"
+    path = str(log.path)
+    args = [path, "--out", str(out), "--segment-seconds", "1.5", "--fix", "compliance_margin"]
+    assert cli.main([*args, "--max-iterations", "1", "--fix", "punch"]) == cli.EXIT_NOT_CONVERGED
+    assert not out.exists() and not list(tmp_path.glob(".servo*"))
+    write_json(out, report(fit, [log], config))
+    assert read_calibration(out).servo.compliance_slope == fit.values["compliance_slope"]
+
+
+def test_a_fit_that_cannot_converge_raises(good_log: Path) -> None:
+    # Presents that equal the goals at once: no servo can follow like that within one step.
+    with pytest.raises(FitError, match="did not converge|no step lowers"):
+        identify(
+            [read_log(good_log)],
+            SysidConfig(segment_seconds=1.0, max_iterations=1, heldout_every=0),
+            progress=lambda s: None,
+        )
+
+
+def test_the_robot_side_imports_no_simulator() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, deploy.runlog, deploy.sysid, deploy.cli, hantr_rl.sysid\n"
+        "heavy = {'jax', 'torch', 'brax', 'optax', 'mujoco'}\n"
+        "print(sorted(heavy & {m.split('.')[0] for m in sys.modules}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
