@@ -1,7 +1,7 @@
 """The CPU backend: the locomotion task around MuJoCo's thread-pooled batch stepper.
 
 ``mujoco.batch.Batch`` steps ``num_envs`` simulations of one model in C on a thread pool; this is
-the fast way to simulate on a CPU (the README's benchmark compares it with MJX). The task logic is
+the fast way to simulate on a CPU (docs/benchmarks.md compares it with MJX). The task logic is
 the same as the MJX backend's: :class:`envs.locomotion.Locomotion`'s pure JAX functions, jitted
 and vmapped over the batch, with the AX-12A torque law evaluated in numpy before every substep.
 

@@ -6,7 +6,7 @@ State`` are pure functions of one environment; the caller jits and vmaps them (o
 :meth:`MjxLocomotion.domain_randomize` is a pure ``f(model, rng) -> (model, in_axes)`` in the
 MuJoCo Playground style.
 
-On this project's 2-core CPU MJX is slow (see the README's benchmark); it is the backend for
+On this project's 2-core CPU MJX is slow (see docs/benchmarks.md); it is the backend for
 accelerators and for differentiable work. The CPU backend is :mod:`envs.batch_env`.
 """
 

@@ -9,10 +9,11 @@ no-load speed at the logged voltage), gearbox friction and damping, read delay, 
 per-joint-group torque scale.
 
 The optimiser is Levenberg-Marquardt over finite differences, each Jacobian one batch of
-candidates on ``mujoco.batch``, the read delay's column from the trajectory's slope; chosen by
-measurement over gradients through MJX (``benchmarks/bench_sysid.py``; the README has the
-figures). Every parameter has a weak Gaussian prior around the datasheet (so a direction the
-data do not determine stays where the datasheet puts it, and says so); the uncertainty is the
+candidates on ``mujoco.batch``, the read delay's column from the trajectory's slope; chosen over
+gradients through MJX, whose compile did not finish in 8 minutes on the 2-core CPU
+(``benchmarks/bench_sysid.py``; figures in docs/sysid.md). Every parameter has a weak Gaussian prior
+around the datasheet (so a direction the data do not determine stays where the datasheet puts it,
+and says so); the uncertainty is the
 segment-clustered sandwich covariance, the linearised bootstrap over segments. A fit that does
 not converge raises :class:`FitError` and nothing is written.
 

@@ -145,8 +145,8 @@ class GaitParams:
             adaptive gait with its detector off: C reaches ``descent_depth``).
         freeze: where a striking leg is frozen, one of :data:`FREEZE_RULES`. Default
             ``level``, chosen by measurement (``experiments.adaptive``, 32 paired seeds, the
-            thesis's loop, 0.3 m/s; the README): the lowest torso height variance of the four
-            rules, 7.5 mm^2 on flat ground and 12.8 on rough (``restore`` 16.4 and 20.6,
+            thesis's loop, 0.3 m/s; docs/thesis_experiments.md): the lowest torso height variance of
+            the four rules, 7.5 mm^2 on flat ground and 12.8 on rough (``restore`` 16.4 and 20.6,
             ``commanded`` 11.6 and 18.8, ``measured`` 50.1 and 57.5), at the commanded height
             (198 mm against the non-adaptive gait's 197 mm). Its cost: 0.96 mid-air stops a
             second on flat ground against ``restore``'s 0.56 (strike precision 0.83 against

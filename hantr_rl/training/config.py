@@ -123,17 +123,17 @@ TRAINING_GAIT = GaitParams(stride=0.04, descent_depth=0.01)
 """The tripod gait under the default residual policy: shorter strides and a shallower segment C
 than ``GaitParams()``. With zero residual at 0.3 m/s on flat ground (16 robots, 7 s) it tracks
 with a speed error of 0.046 m/s against 0.115 m/s for ``GaitParams()``, whose deeper descents
-surge the body at every stride (measured; see the README)."""
+surge the body at every stride (measured; see docs/training.md)."""
 
 
 def training_task() -> LocomotionConfig:
     """The task the default run trains on: a residual policy over the tripod gait.
 
     The action is a foottip offset over :data:`TRAINING_GAIT`'s targets through the IKT
-    (``action_mode="residual"``): chosen over joint-space actions by measurement (README,
-    "Joint-space or residual actions"). The actor observes only what ``hantr-deploy`` can read
-    on the robot (joint ticks and regulating errors from the bus, the previous action, the
-    command, the clock, the gait's targets): ``deploy/`` has no IMU driver yet, so a policy that
+    (``action_mode="residual"``): chosen over joint-space actions by measurement (docs/training.md,
+    "Joint-space or residual actions"). The actor observes only what ``hantr-deploy`` can read on
+    the robot (joint ticks and regulating errors from the bus, the previous action, the command, the
+    clock, the gait's targets): ``deploy/`` has no IMU driver yet, so a policy that
     observes gyro and gravity could not be run there.
     """
     return LocomotionConfig(use_imu=False, action_mode="residual", gait=TRAINING_GAIT)
