@@ -4,7 +4,7 @@
     python train.py --config configs/rough.yaml num_envs=128 env.command.max_speed=0.2
     python train.py --resume runs/hantr-20260101-120000 iterations=3000
 
-Every setting is a key of :class:`hantr_rl.training.config.TrainConfig` (``env.*`` is the task's
+Every setting is a key of :class:`training.config.TrainConfig` (``env.*`` is the task's
 :class:`envs.locomotion.LocomotionConfig`); ``key=value`` overrides apply after the YAML file. An
 unknown key or a wrong type stops with a message that lists the valid keys. The run directory
 (``runs/<name>-<timestamp>/``) gets the resolved ``config.yaml``, checkpoints, TensorBoard logs
@@ -39,9 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     from pathlib import Path
 
     from hantr_rl.config import ConfigError
-    from hantr_rl.training.checkpoints import CheckpointError
-    from hantr_rl.training.config import load_config
-    from hantr_rl.training.run import RunStepError, train
+    from training.checkpoints import CheckpointError
+    from training.config import load_config
+    from training.run import RunStepError, train
 
     try:
         if args.resume is not None:

@@ -1,6 +1,6 @@
 # The default training run: `python train.py` reads this file. It only names the run and the
 # algorithm/backend pair; every other value is the default of
-# hantr_rl.training.config.TrainConfig (see `training_task()` for the task), so
+# training.config.TrainConfig (see `training_task()` for the task), so
 # `TrainConfig()` in Python and `python train.py` train the same thing. The run directory's
 # config.yaml holds the resolved whole.
 #

@@ -1,6 +1,6 @@
 """Exported policy bundles on the robot: load, validate, evaluate the policy.
 
-A bundle is a directory written by :mod:`hantr_rl.export`:
+A bundle is a directory written by :mod:`training.export`:
 
 * ``contract.json``: the sim-to-real contract (:mod:`hantr_rl.contract` owns its JSON form, its
   version and its validation: ``{"format": "hantr-bundle", "format_version": 1, "versions",

@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="servo identification routine (deploy.sysid), torso on a stand, legs in the air:"
         " steps and chirps per joint group inside the safety limits; needs --log; fit the log"
-        " with python -m hantr_rl.sysid",
+        " with python -m training.sysid",
     )
     ap.add_argument("--dry-run", action="store_true", help="no torque: read and print goals")
     ap.add_argument(
@@ -326,7 +326,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.max_tilt is not None and args.imu is None:
         ap.error("--max-tilt needs --imu: only the IMU measures the tilt")
     if args.sysid and args.log is None:
-        ap.error("--sysid needs --log FILE: the log is what python -m hantr_rl.sysid fits")
+        ap.error("--sysid needs --log FILE: the log is what python -m training.sysid fits")
     imu = None
     try:
         imu = _open_imu(args)

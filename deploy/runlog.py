@@ -4,7 +4,7 @@
 seconds, radians, volts) and refuses, with a :class:`LogError` that says what is wrong and what
 to do, a file that cannot be replayed faithfully: missing columns, non-numeric values, time that
 does not increase, another robot's servos (IDs other than HAntR's 0..23), too few rows. The
-servo identification (``python -m hantr_rl.sysid``) replays these logs in the simulator; its
+servo identification (``python -m training.sysid``) replays these logs in the simulator; its
 own check that a log moves enough to identify anything is :func:`check_motion`.
 
 Standard library and numpy only: it runs wherever the logs are, the robot included.

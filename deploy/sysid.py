@@ -6,7 +6,7 @@ in on each other) about the home pose: steps of several sizes, held long enough 
 a linear chirp. The steps' errors saturate the servos (their duty and speed limits: voltage,
 stall torque, no-load speed), their ends show the small-error law (compliance margin and slope,
 punch, friction); the chirp sweeps the dynamics (damping, inertia, delay). ``python -m
-hantr_rl.sysid`` fits the log.
+training.sysid`` fits the log.
 
 Every goal stays :data:`LIMIT_MARGIN` inside the safety limits it is given (the runtime's
 filter, which clips and rate-limits every goal, comes after it), so no point of the routine,

@@ -202,7 +202,7 @@ class LocomotionConfig:
     slope_angle: float = math.radians(10.0)
     payload: Literal["as_built", "autonomous"] = "as_built"
     servo_params: str | None = None
-    """A servo calibration file (``python -m hantr_rl.sysid``'s ``servo.json``) replacing the
+    """A servo calibration file (``python -m training.sysid``'s ``servo.json``) replacing the
     datasheet's servo, gearbox friction and damping; the randomisation's servo scales apply to
     it, and its supply voltage and read delay ranges are moved to centre on the fitted ones
     (same widths). ``None``: the datasheet's."""

@@ -183,7 +183,7 @@ def servo_torque(
 # A calibration: the servo law and the joints fitted to a robot's logs, as a JSON file
 # --------------------------------------------------------------------------------------------
 CALIBRATION_FORMAT = "hantr-servo-calibration"
-"""The ``format`` of a calibration file (``python -m hantr_rl.sysid``'s ``servo.json``)."""
+"""The ``format`` of a calibration file (``python -m training.sysid``'s ``servo.json``)."""
 CALIBRATION_VERSION = 1
 """Its ``format_version``; a file of another version is refused."""
 _FITTED_SERVO_FIELDS = (
@@ -275,7 +275,7 @@ class ServoCalibration:
 
 
 def read_calibration(path: str | Path) -> ServoCalibration:
-    """The calibration in a ``python -m hantr_rl.sysid`` JSON file (its ``calibration`` entry).
+    """The calibration in a ``python -m training.sysid`` JSON file (its ``calibration`` entry).
 
     Raises:
         ValueError: the file is missing, not JSON, of another format or version, or malformed;
@@ -286,7 +286,7 @@ def read_calibration(path: str | Path) -> ServoCalibration:
         data = json.loads(path.read_text())
     except FileNotFoundError:
         raise ValueError(
-            f"{path}: no such servo calibration; fit one with python -m hantr_rl.sysid LOG.csv"
+            f"{path}: no such servo calibration; fit one with python -m training.sysid LOG.csv"
             f" --out {path}"
         ) from None
     except (OSError, json.JSONDecodeError) as exc:
@@ -296,7 +296,7 @@ def read_calibration(path: str | Path) -> ServoCalibration:
     if data.get("format_version") != CALIBRATION_VERSION:
         raise ValueError(
             f"{path}: calibration format_version {data.get('format_version')!r}; this version"
-            f" reads {CALIBRATION_VERSION}: fit it again with python -m hantr_rl.sysid"
+            f" reads {CALIBRATION_VERSION}: fit it again with python -m training.sysid"
         )
     try:
         return ServoCalibration.from_json(data["calibration"])

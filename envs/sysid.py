@@ -1,6 +1,6 @@
 """Servo identification: fit the simulator's servos to a robot's own logs.
 
-``python -m hantr_rl.sysid LOG.csv ... --out servo.json`` (the entry point, :mod:`hantr_rl.sysid`)
+``python -m training.sysid LOG.csv ... --out servo.json`` (the entry point, :mod:`training.sysid`)
 calls :func:`identify`: the logs (:mod:`deploy.runlog`) are cut into segments, most are fitted,
 every :attr:`SysidConfig.heldout_every`-th is held out, and the replay (:mod:`envs.replay`)
 compares simulated with logged positions. The parameters (:data:`PARAMETERS`): compliance

@@ -305,7 +305,7 @@ def build_parser() -> Any:
         "--servo-json",
         type=Path,
         default=None,
-        help="servos and joint friction from a calibration file (python -m hantr_rl.sysid's"
+        help="servos and joint friction from a calibration file (python -m training.sysid's"
         " format) instead of the datasheet's: e.g. the hidden truth of a sysid test",
     )
     ap.add_argument(

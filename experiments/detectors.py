@@ -2,8 +2,8 @@
 
     python -m experiments.detectors [--out detectors.json] [--detector-out strike_detector.npz]
 
-Fits the detectors of :mod:`hantr_rl.training.detectors` on tripod-gait rollouts with
-detection off (:func:`hantr_rl.training.strikes.rollouts`, randomised robots of seed 0, flat
+Fits the detectors of :mod:`training.detectors` on tripod-gait rollouts with
+detection off (:func:`training.strikes.rollouts`, randomised robots of seed 0, flat
 and 2 and 4 cm rough ground, foottip speeds 0.1 to 0.5 m/s) and scores them, with the fixed
 tables and the Jacobian-scaled threshold (:mod:`hantr_rl.thresholds`), on:
 
@@ -30,7 +30,7 @@ import numpy as np
 
 from hantr_rl import thresholds as th
 from hantr_rl.atomic import write_text_atomic
-from hantr_rl.training import detectors, strikes
+from training import detectors, strikes
 
 SPEEDS = (0.1, 0.2, 0.3, 0.4, 0.5)
 """Foottip speeds of every cell [m/s]."""

@@ -29,7 +29,7 @@ from envs.locomotion import LocomotionConfig
 from experiments import _report
 from hantr_rl import thresholds as th
 from hantr_rl.gait import GaitParams
-from hantr_rl.training import strikes
+from training import strikes
 
 ORACLE_DELAY = 3
 """Control periods of true contact before the oracle ends a descent (60 ms at 50 Hz)."""

@@ -4,7 +4,7 @@ The thesis (4.2.1) detects a strike when a leg's mean absolute regulating error 
 fixed threshold, and names two better methods: a dynamic model of the leg that predicts the
 error a free swing would have, and the leg's geometric Jacobian. This module holds the maths of
 the learned detectors; :mod:`hantr_rl.strike_detector` (numpy, for the robot) and
-:mod:`hantr_rl.training.detectors` (jax and optax, for fitting) are its thin users.
+:mod:`training.detectors` (jax and optax, for fitting) are its thin users.
 
 **Inputs** are only what the robot has each control period, per leg: the present positions read
 on the bus and the goals written one period earlier [ticks], the same pair from the

@@ -3,7 +3,7 @@
 One module owns the contract, so the simulator and the robot cannot drift apart:
 
 - :class:`Contract` and its JSON form, the ``contract.json`` of a bundle (:data:`FORMAT`,
-  version :data:`FORMAT_VERSION`): :meth:`Contract.to_json` writes it (``hantr_rl.export``),
+  version :data:`FORMAT_VERSION`): :meth:`Contract.to_json` writes it (``training.export``),
   :func:`parse` reads and validates it (``deploy.bundle``). A contract without a
   ``format_version`` is version 1; one of a version this code does not read is refused.
 - :func:`observation_layout`: the actor observation's segments for an action mode and IMU.
@@ -377,7 +377,7 @@ def parse(
         raise ContractError(
             f"contract.json: format_version {version!r} is not one this code reads"
             f" ({', '.join(map(str, SUPPORTED_VERSIONS))}): re-export the bundle with this"
-            " hantr-rl (python -m hantr_rl.export RUN_DIR), or update hantr-rl on the robot"
+            " hantr-rl (python -m training.export RUN_DIR), or update hantr-rl on the robot"
         )
     ids = [int(i) for i in _get(data, "servo_ids", "")]
     if ids != list(spec.SERVO_IDS):

@@ -13,7 +13,7 @@ period, which legs struck. The same runner serves the simulator's gait rollouts
     fired = runner.step(present_ticks, goal_ticks, foottip_speed, target_height)  # (6,) bool
     state, q_goal, info = gait_np.step(params, state, present_ticks, goal_ticks, detected=fired)
 
-Fitting lives in :mod:`hantr_rl.training.detectors` (jax, optax).
+Fitting lives in :mod:`training.detectors` (jax, optax).
 """
 
 from __future__ import annotations

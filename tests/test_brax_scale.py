@@ -16,7 +16,7 @@ not cache an executable that has host callbacks, and the episode tap is one. Mea
 2-core machine with other work on the second core: 291 to 302 s with an empty cache, 82 s with
 a warm one; it was 584 s cold when the resume compiled every program anew and Brax's unused
 evaluator compiled a reset of 128 environments in both runs (see
-``hantr_rl.training.brax_ppo._NoEvalEnv``).
+``training.brax_ppo._NoEvalEnv``).
 
 The chunked vmap itself is checked against one plain vmap on a toy environment (no compile of
 MJX), and the chunk sizes against jaxlib's split threshold.
@@ -39,7 +39,7 @@ from support import jax_subprocess_env
 
 from envs import cpu_lapack
 from envs.wrappers import VmapModelWrapper
-from hantr_rl.training.run import checkpoints
+from training.rundir import checkpoints
 
 REPO = Path(__file__).resolve().parents[1]
 NUM_ENVS = 64
@@ -73,9 +73,9 @@ _SCRIPT = textwrap.dedent(
     import json, sys
     import jax
     from envs import cpu_lapack
-    from hantr_rl.training.brax_ppo import make_env
-    from hantr_rl.training.config import load_config
-    from hantr_rl.training.run import train
+    from training.brax_ppo import make_env
+    from training.config import load_config
+    from training.run import train
     run_dir, overrides = sys.argv[1], sys.argv[2:]
     cfg = load_config(None, overrides)
     hist = []

@@ -1,7 +1,7 @@
 """Tests of deploy.bundle: contract validation, numpy and ONNX evaluators, observations as the env.
 
 The bundle fixture is written here with numpy (a random MLP) around the contract that
-:func:`hantr_rl.export.contract` derives from an :class:`envs.locomotion.Locomotion` task, so the
+:func:`training.export.contract` derives from an :class:`envs.locomotion.Locomotion` task, so the
 runtime's reader is checked against the exporter's writer and the observation against the
 environment's own ``observe``.
 """
@@ -62,7 +62,7 @@ def write_bundle(
     np.savez(root / "policy.npz", **weights)
     (root / "contract.json").write_text(json.dumps(contract))
     if onnx:
-        from hantr_rl.export import onnx_from_weights
+        from training.export import onnx_from_weights
 
         onnx_from_weights(weights, root / "policy.onnx")
     return weights
@@ -70,7 +70,7 @@ def write_bundle(
 
 @pytest.fixture(scope="module")
 def contract(task: Any) -> dict[str, Any]:
-    from hantr_rl.export import contract as make_contract
+    from training.export import contract as make_contract
 
     size = sum(s.size for s in task.observation_layout())
     return make_contract(task, "rsl_rl", size, task.action_size)
@@ -95,7 +95,7 @@ def test_exported_contract_parses(contract: dict[str, Any], task: Any) -> None:
 def test_numpy_policy_matches_the_exporters_reference(
     tmp_path: Path, contract: dict[str, Any], activation: str
 ) -> None:
-    from hantr_rl.export import mlp_forward
+    from training.export import mlp_forward
 
     weights = write_bundle(tmp_path, contract, activation)
     policy = NumpyPolicy(tmp_path / "policy.npz")

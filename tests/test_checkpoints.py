@@ -1,4 +1,4 @@
-"""Checkpoints load without running code (:mod:`hantr_rl.training.checkpoints`).
+"""Checkpoints load without running code (:mod:`training.checkpoints`).
 
 Round trips keep every value, dtype and container type (the backend's ``GaitState``, Brax's
 ``RunningStatisticsState`` and ``UInt64``). A file that would run code when unpickled, as a
@@ -22,10 +22,10 @@ from support import TINY_RSL
 
 import train as train_cli
 from hantr_rl.gait import GaitState
-from hantr_rl.training import brax_ppo, checkpoints
-from hantr_rl.training.checkpoints import CheckpointError
-from hantr_rl.training.config import load_config
-from hantr_rl.training.run import CHECKPOINT_DIR, save_config
+from training import brax_ppo, checkpoints
+from training.checkpoints import CheckpointError
+from training.config import load_config
+from training.rundir import CHECKPOINT_DIR, save_config
 
 NORMALIZER_BATCH = 16
 """Observations the test normaliser has seen, so that its statistics are not the initial ones."""
@@ -207,13 +207,13 @@ def test_resume_from_an_old_checkpoint_says_how_to_upgrade(tmp_path, capsys):
     torch.save({"iter": 2, "payload": _RunsCode(marker)}, run_dir / CHECKPOINT_DIR / "model_2.pt")
     assert train_cli.main(["--resume", str(run_dir)]) == 2
     err = capsys.readouterr().err
-    assert "python -m hantr_rl.training.checkpoints --trust" in err
+    assert "python -m training.checkpoints --trust" in err
     assert "finish the run with" not in err  # resuming again would not help
     assert not marker.exists()
 
 
 def test_export_of_an_old_brax_run_says_how_to_upgrade(tmp_path, capsys):
-    from hantr_rl import export
+    from training import export
 
     run_dir = tmp_path / "run"
     (run_dir / CHECKPOINT_DIR).mkdir(parents=True)
@@ -223,5 +223,5 @@ def test_export_of_an_old_brax_run_says_how_to_upgrade(tmp_path, capsys):
     old = run_dir / CHECKPOINT_DIR / "params_3.pkl"
     old.write_bytes(pickle.dumps({"iteration": 3, "params": _RunsCode(marker)}))
     assert export.main([str(run_dir)]) == 2
-    assert f"python -m hantr_rl.training.checkpoints --trust {old}" in capsys.readouterr().err
+    assert f"python -m training.checkpoints --trust {old}" in capsys.readouterr().err
     assert not marker.exists()

@@ -16,8 +16,9 @@ import pytest
 
 from envs.locomotion import Locomotion, LocomotionConfig
 from experiments import compare
-from hantr_rl import export, spec
+from hantr_rl import spec
 from hantr_rl.gait import GaitParams, table6_threshold
+from training import export
 
 SPEED = 0.15
 """Commanded forward speed of the tiny runs [m/s]."""

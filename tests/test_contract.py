@@ -30,7 +30,7 @@ from deploy.controllers import ControlInput, PolicyController
 from envs.locomotion import Locomotion, LocomotionConfig, NoiseConfig
 from hantr_rl import contract as sim2real
 from hantr_rl import kinematics_np, spec
-from hantr_rl.export import contract as make_contract
+from training.export import contract as make_contract
 
 ATOL_OBS_JAX_VS_NUMPY = 1e-6
 """Observation encoded in float32 (jax.numpy) vs float64 (numpy) from the same readings: the

@@ -173,7 +173,7 @@ def test_runner_matches_the_training_features_of_a_rollout() -> None:
     """The robot's runner and the fit's feature pass see the same numbers, resets included."""
     from types import SimpleNamespace
 
-    from hantr_rl.training import detectors
+    from training import detectors
 
     rng = np.random.default_rng(3)
     t_len, n = 9, 3

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 from envs.locomotion import Locomotion
-from hantr_rl import export, spec
-from hantr_rl.training.config import load_config
-from hantr_rl.training.run import train
+from hantr_rl import spec
+from training import export
+from training.config import load_config
+from training.run import train
 
 PARITY_ATOL = 1e-5
 N_OBS = 1000
@@ -153,7 +154,7 @@ def test_run_fits_thresholds_into_the_bundle(run):
     from deploy.bundle import load_bundle
     from deploy.cli import threshold_file
     from hantr_rl.thresholds import FEATURE_NAMES, ThresholdModel
-    from hantr_rl.training import strikes
+    from training import strikes
 
     run_dir, cfg = run
     report = json.loads((run_dir / strikes.REPORT_FILE).read_text())

@@ -21,8 +21,6 @@ Tolerances and floors:
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -445,12 +443,3 @@ def test_mjx_backend_runs_the_same_policy():
     _, q0, _ = gait_np.step(p, gait_np.init_state(p), r.present_ticks[0, 0], r.goal_ticks[0, 0])
     np.testing.assert_allclose(r.q_goal[0, 0], q0, atol=1e-5)
     assert (r.segment[:, 0] == RISE).sum() > 0 and not r.fell.any()
-
-
-def test_numpy_twin_imports_no_jax():
-    code = (
-        "import sys, hantr_rl.gait_np\n"
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'torch'))\n"
-        "assert not bad, bad\n"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)

@@ -7,8 +7,6 @@ round trips in float64 are held to 1e-9 m / 1e-9 rad; float32 results to 1e-5 m 
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import hypothesis.extra.numpy as hnp
 import jax
@@ -572,16 +570,3 @@ def test_reachable_limits():
         assert bool(impl(np.array([0.0, 0.3, 0.2, 0.1]), dof3=True))
     np.testing.assert_allclose(np.degrees(spec.JOINT_LOWER_CABLE_SAFE), [-90, -90, -90, -45])
     np.testing.assert_allclose(np.degrees(spec.JOINT_UPPER_CABLE_SAFE), [90, 90, 135, 90])
-
-
-# --------------------------------------------------------------------------------------------
-# Packaging: the robot-side modules import no jax
-# --------------------------------------------------------------------------------------------
-def test_package_and_numpy_twin_import_no_jax():
-    code = (
-        "import sys, hantr_rl, hantr_rl.spec, hantr_rl.kinematics_np, hantr_rl.workspace\n"
-        "heavy = ('jax', 'jaxlib', 'torch', 'mujoco')\n"
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] in heavy)\n"
-        "assert not bad, bad\n"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)

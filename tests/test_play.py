@@ -21,8 +21,9 @@ from envs import play
 from envs import play_session as ps
 from envs.locomotion import CommandConfig, Locomotion, LocomotionConfig
 from experiments.compare import TERRAINS, LearnedController
-from hantr_rl import export, gait, spec
+from hantr_rl import gait, spec
 from hantr_rl.config import ConfigError
+from training import export
 
 WALK_SECONDS = 2.0
 """Walking time of each leg of the steering runs [s]."""

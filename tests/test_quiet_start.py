@@ -38,7 +38,7 @@ def _stdout_of(code: str) -> str:
 @pytest.mark.skipif(importlib.util.find_spec("warp") is not None, reason="Warp is installed")
 def test_mjx_and_brax_modules_import_without_the_warp_notice():
     assert NOTICE in _stdout_of("import mujoco.mjx")
-    quiet = "import envs.wrappers, envs.mjx_env, hantr_rl.training.brax_ppo; print('imported')"
+    quiet = "import envs.wrappers, envs.mjx_env, training.brax_ppo; print('imported')"
     assert _stdout_of(quiet) == "imported\n"
 
 

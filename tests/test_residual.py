@@ -163,7 +163,7 @@ def test_runtime_reproduces_the_environment(residual_env: BatchLocomotion, tmp_p
 
     from deploy.bundle import load_bundle
     from deploy.controllers import ControlInput, PolicyController
-    from hantr_rl.export import contract as make_contract
+    from training.export import contract as make_contract
 
     env = residual_env
     task = env.task

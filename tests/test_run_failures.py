@@ -17,9 +17,10 @@ import pytest
 from support import TINY_RSL
 
 import train as train_cli
-from hantr_rl import export
-from hantr_rl.training import rsl, strikes
-from hantr_rl.training.run import Progress, RunStepError, checkpoints
+from training import export, rsl, strikes
+from training.progress import Progress
+from training.run import RunStepError
+from training.rundir import checkpoints
 
 TINY = TINY_RSL
 

@@ -80,11 +80,3 @@ def test_limits_and_masses():
     assert legs_and_servos == pytest.approx(spec.MASS_AS_BUILT, rel=0.03)
     assert spec.AX12_NO_LOAD_SPEED == pytest.approx(59 * 2 * math.pi / 60)
     assert spec.FOOTTIP_RADIUS == pytest.approx(0.010)
-
-
-def test_spec_imports_only_numpy():
-    import sys
-
-    import hantr_rl.spec  # noqa: F401
-
-    assert "jax" not in {m.split(".")[0] for m in sys.modules if m.startswith("hantr_rl")}

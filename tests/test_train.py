@@ -28,10 +28,10 @@ from support import TINY_RSL, jax_subprocess_env
 
 import train as train_cli
 from hantr_rl.config import ConfigError
-from hantr_rl.training.checkpoints import load_torch, tree_from_torch
-from hantr_rl.training.config import TrainConfig, load_config
-from hantr_rl.training.rsl import ENV_STATE_TYPES
-from hantr_rl.training.run import checkpoints, load_run_config, train
+from training.checkpoints import ENV_STATE_TYPES, load_torch, tree_from_torch
+from training.config import TrainConfig, load_config
+from training.run import train
+from training.rundir import checkpoints, load_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -118,8 +118,8 @@ _BRAX_SCRIPT = textwrap.dedent(
     """
     import json, sys
     import jax
-    from hantr_rl.training.config import load_config
-    from hantr_rl.training.run import train
+    from training.config import load_config
+    from training.run import train
     run_dir, overrides = sys.argv[1], sys.argv[2:]
     hist = []
     cfg = load_config(None, overrides)
@@ -167,7 +167,7 @@ def test_brax_learns_on_two_devices(brax_two_devices):
 
 
 def _check_brax_bundle(run_dir: Path, out: Path, atol: float, rtol: float = 0.0) -> None:
-    from hantr_rl import export
+    from training import export
 
     export.export_run(run_dir, out)
     _, policy, _ = export.training_policy(run_dir)

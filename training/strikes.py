@@ -70,7 +70,7 @@ class StrikeFitConfig:
     fit_steps: int = 500
     """optax Adam steps (full batch) of the Jacobian-scaled threshold."""
     detector: bool = True
-    """Also fit the learned strike detectors (:mod:`hantr_rl.training.detectors`), keep the
+    """Also fit the learned strike detectors (:mod:`training.detectors`), keep the
     one with the best held-out F1 as ``strike_detector.npz`` and export it into the bundle."""
     detector_hidden: tuple[int, ...] = (8,)
     """Hidden layer widths of the classifier."""
@@ -262,7 +262,7 @@ def fit_for_run(cfg: StrikeFitConfig, run_dir: str | Path, seed: int, ctrl_dt: f
     Returns:
         The path of the model file.
     """
-    from hantr_rl.training import detectors
+    from training import detectors
 
     run_dir = Path(run_dir)
     steps = int(round(cfg.seconds / ctrl_dt))

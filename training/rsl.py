@@ -12,7 +12,7 @@ written after iteration ``it`` as ``iter = it``; here ``iter`` is the number of 
 iterations, so that ``learn`` resumes at the next one instead of repeating the last.
 
 A checkpoint holds tensors and plain containers only and is read with
-``torch.load(weights_only=True)`` (:mod:`hantr_rl.training.checkpoints`): loading a downloaded
+``torch.load(weights_only=True)`` (:mod:`training.checkpoints`): loading a downloaded
 run's checkpoint runs none of its code.
 """
 
@@ -30,15 +30,12 @@ from rsl_rl.runners import OnPolicyRunner
 from envs.batch_env import BatchLocomotion
 from envs.wrappers import RslRlVecEnv
 from hantr_rl.atomic import atomic_path
-from hantr_rl.gait import GaitState
-from hantr_rl.training.checkpoints import load_torch, tree_from_torch, tree_to_torch
-from hantr_rl.training.config import TrainConfig
-from hantr_rl.training.run import CHECKPOINT_DIR, Progress, latest_checkpoint
+from training.checkpoints import ENV_STATE_TYPES, load_torch, tree_from_torch, tree_to_torch
+from training.config import TrainConfig
+from training.progress import Progress, quiet_stdout
+from training.rundir import CHECKPOINT_DIR, latest_checkpoint
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["critic"]}
-ENV_STATE_TYPES = (GaitState,)
-"""The classes in the backend's ``state_dict`` (the residual gait's state), by name in a
-checkpoint; loading builds no other."""
 
 
 def train_cfg(cfg: TrainConfig) -> dict[str, Any]:
@@ -106,8 +103,6 @@ class HantrRunner(OnPolicyRunner):
         progress: bool = False,
         callback: Callable[[int, dict[str, float]], None] | None = None,
     ) -> None:
-        from hantr_rl.training.run import quiet_stdout
-
         with quiet_stdout():  # rsl_rl prints both networks
             super().__init__(env, train_cfg(cfg), log_dir=None if run_dir is None else str(run_dir))
         self.hantr_cfg = cfg
@@ -121,8 +116,6 @@ class HantrRunner(OnPolicyRunner):
 
     # ------------------------------------------------------------------ per iteration
     def _log_iteration(self, **kw: Any) -> None:
-        from hantr_rl.training.run import quiet_stdout
-
         lg = self.logger
         with quiet_stdout():
             self._log(**kw)

@@ -24,7 +24,7 @@ import yaml
 from envs.locomotion import LocomotionConfig
 from hantr_rl.config import ConfigError, from_dict, override, parse_overrides
 from hantr_rl.gait import GaitParams
-from hantr_rl.training.strikes import StrikeFitConfig
+from training.strikes import StrikeFitConfig
 
 ALGORITHM_BACKENDS = {"rsl_rl": "cpu", "brax": "mjx"}
 """The backend each algorithm runs on."""
@@ -110,7 +110,7 @@ class BraxConfig:
     """Devices Brax's pmap uses (0: every local device)."""
     episode_stats: bool = True
     """Collect the finished training episodes' returns and metrics with a host callback
-    (:class:`hantr_rl.training.brax_ppo.EpisodeTap`); without it only losses are logged."""
+    (:class:`training.brax_ppo.EpisodeTap`); without it only losses are logged."""
 
     def __post_init__(self) -> None:
         """Validate on the host."""
@@ -170,7 +170,7 @@ class TrainConfig:
     env: LocomotionConfig = field(default_factory=lambda: training_task())
     """The task; by default :func:`training_task`."""
     thresholds: StrikeFitConfig = field(default_factory=StrikeFitConfig)
-    """Adaptive strike thresholds fitted after the policy (:mod:`hantr_rl.training.strikes`)."""
+    """Adaptive strike thresholds fitted after the policy (:mod:`training.strikes`)."""
 
     def __post_init__(self) -> None:
         """Validate on the host, with messages that say what to fix."""

@@ -1,12 +1,12 @@
 """Evaluate a run's policy: speed tracking of a fixed command on the CPU backend.
 
-    python -m hantr_rl.training.evaluate RUN_DIR [--speed 0.3] [--seeds 32] [--seconds 20]
+    python -m training.evaluate RUN_DIR [--speed 0.3] [--seeds 32] [--seconds 20]
 
 Every environment (one per seed) gets the same command, ``--speed`` m/s straight ahead in the
 torso frame and no yaw, for the whole episode (command resampling is switched off, a fall
 restarts the episode with the same command). The task is the run's own, domain randomisation
 included, on ``--terrain`` (default: the run's). The policy is the deterministic one (the
-action mean), exactly as trained (:func:`hantr_rl.export.training_policy`).
+action mean), exactly as trained (:func:`training.export.training_policy`).
 
 Reported per episode, then as a mean with a 95% interval over the seeds
 (:func:`hantr_rl.metrics.summarize`): the mean planar speed error ``|command - velocity|``
@@ -43,7 +43,7 @@ def evaluate(
     """
     from envs.batch_env import BatchLocomotion
     from envs.locomotion import Locomotion
-    from hantr_rl import export
+    from training import export
 
     cfg, policy, _ = export.training_policy(run_dir, checkpoint)
     steps = int(round(seconds / cfg.env.ctrl_dt))
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--json", action="store_true", help="print JSON")
     a = p.parse_args(argv)
-    from hantr_rl.training.checkpoints import CheckpointError
+    from training.checkpoints import CheckpointError
 
     try:
         res = evaluate(a.run_dir, a.speed, a.seeds, a.seconds, a.terrain, a.checkpoint)

@@ -1,7 +1,7 @@
 """Fitting and scoring the learned strike detectors of :mod:`hantr_rl.strike_detector`.
 
 The data are gait rollouts on the CPU batch with detection off, the simulator's true contact
-ending each descent a few periods after touchdown (:func:`hantr_rl.training.strikes.rollouts`):
+ending each descent a few periods after touchdown (:func:`training.strikes.rollouts`):
 every descent's readings are recorded in the air and in the first periods of contact, and up to
 a detector's first detection the closed-loop gait would have seen the same readings. So the
 events of :func:`hantr_rl.metrics.strike_events` on this data are those the detector would have
@@ -317,7 +317,7 @@ def fit_and_choose(
     Args:
         data: terrain name -> data (environments alternate directions of travel, so even and
             odd indices are different directions at every speed, as
-            :func:`hantr_rl.training.strikes.rollouts` lays them out).
+            :func:`training.strikes.rollouts` lays them out).
         threshold_model: the Jacobian-scaled threshold to score beside them, if fitted.
         hidden: the classifier's hidden widths (:func:`fit_classifier`).
         steps: the classifier's optimiser steps.

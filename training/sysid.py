@@ -1,4 +1,4 @@
-"""``python -m hantr_rl.sysid LOG.csv [LOG2.csv ...] --out servo.json``: servo identification.
+"""``python -m training.sysid LOG.csv [LOG2.csv ...] --out servo.json``: servo identification.
 
 Fits the simulator's AX-12A servos (compliance margin and slope, punch, supply voltage or stall
 torque and no-load speed, gearbox friction and damping, read delay and jitter, optionally a
@@ -10,8 +10,8 @@ the uncertainties, the error before and after) and ``servo.png`` next to it, eac
 Exit status: 0 after a converged fit; 1 when the fit did not converge (nothing is written);
 2 for a log that cannot be used or bad arguments (the message says what to fix).
 
-This module only parses arguments; the simulator (mujoco) is imported when a fit starts, so
-``hantr_rl`` itself stays importable on the robot.
+This module only parses arguments; the simulator (mujoco) is imported when a fit starts, so the
+command answers ``--help`` and a bad argument without loading it.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USAGE = 0, 1, 2
 def build_parser() -> argparse.ArgumentParser:
     """The command line."""
     ap = argparse.ArgumentParser(
-        prog="python -m hantr_rl.sysid",
+        prog="python -m training.sysid",
         description="Fit the simulator's servo model to hantr-deploy CSV logs (torso on a"
         " stand, e.g. hantr-deploy --sysid --log LOG.csv).",
     )

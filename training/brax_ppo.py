@@ -16,7 +16,7 @@ rsl_rl's actor, so both export to the same bundle. The actor reads ``obs["state"
 One iteration is one Brax training step (``brax.batch_size * brax.num_minibatches`` unrolls of
 ``brax.unroll_length``). After every iteration ``checkpoints/params_<k>.npz`` holds
 ``(normalizer, policy, value)`` parameters: arrays and a JSON tree, read without pickle
-(:mod:`hantr_rl.training.checkpoints`). Brax's ``train`` keeps its optimizer moments, key and
+(:mod:`training.checkpoints`). Brax's ``train`` keeps its optimizer moments, key and
 environment states internal, so ``--resume`` here warm-starts from the latest parameters
 (same network and normaliser, continued iteration count, seed ``seed + k`` for the rollouts, the
 same randomised environment models as the first run), which is not bit-identical to an
@@ -51,15 +51,10 @@ import jax
 import numpy as np
 from brax.envs.base import Env, State, Wrapper
 
-from hantr_rl.training.checkpoints import load_brax_params, save_brax_params
-from hantr_rl.training.config import TrainConfig
-from hantr_rl.training.run import (
-    CHECKPOINT_DIR,
-    Progress,
-    latest_checkpoint,
-    quiet_stdout,
-    summary_writer,
-)
+from training.checkpoints import load_brax_params, save_brax_params
+from training.config import TrainConfig
+from training.progress import Progress, quiet_stdout, summary_writer
+from training.rundir import CHECKPOINT_DIR, latest_checkpoint
 
 _PMAP_AXIS = "i"
 """``brax.training.agents.ppo.train._PMAP_AXIS_NAME``."""
@@ -123,7 +118,7 @@ def network_factory(cfg: TrainConfig) -> Callable[..., Any]:
 def save_params(path: str | Path, params: Any, iteration: int) -> None:
     """Write ``(normalizer, policy, value)`` and the completed iterations as a safe ``.npz``.
 
-    See :func:`hantr_rl.training.checkpoints.save_brax_params`: arrays and a JSON tree, no
+    See :func:`training.checkpoints.save_brax_params`: arrays and a JSON tree, no
     pickle, so :func:`load_params` runs no code from the file.
     """
     save_brax_params(path, params, iteration)

@@ -18,7 +18,7 @@ containers, arrays, numbers and the few classes it is given by name (``GaitState
 
 Runs of earlier versions wrote ``model_<k>.pt`` with pickled numpy objects and
 ``params_<k>.pkl`` with pickle. Loading one raises :class:`CheckpointError`, which says so. For a
-file one trusts (one's own run), ``python -m hantr_rl.training.checkpoints --trust PATH``
+file one trusts (one's own run), ``python -m training.checkpoints --trust PATH``
 unpickles it once and rewrites it in the safe format (``params_<k>.pkl`` becomes
 ``params_<k>.npz``, the original kept as ``params_<k>.pkl.pickle-backup``).
 """
@@ -38,10 +38,12 @@ from typing import Any, Final
 import numpy as np
 
 from hantr_rl.atomic import atomic_path
-from hantr_rl.training.run import CHECKPOINT_DIR
+from hantr_rl.gait import GaitState
+from training.rundir import CHECKPOINT_DIR
 
 __all__ = [
     "BRAX_FORMAT",
+    "ENV_STATE_TYPES",
     "CheckpointError",
     "load_brax_params",
     "load_torch",
@@ -56,8 +58,11 @@ __all__ = [
 
 BRAX_FORMAT: Final = "hantr-brax-params-1"
 """``__format__`` of a Brax parameter file: its layout, checked on load."""
+ENV_STATE_TYPES = (GaitState,)
+"""The classes in the rsl_rl backend's ``state_dict`` (the residual gait's state), by name in a
+checkpoint; loading builds no other."""
 _BACKUP_SUFFIX: Final = ".pickle-backup"
-_UPGRADE: Final = "python -m hantr_rl.training.checkpoints --trust"
+_UPGRADE: Final = "python -m training.checkpoints --trust"
 
 
 class CheckpointError(ValueError):
@@ -287,8 +292,6 @@ def upgrade(path: str | Path) -> Path:
     import torch
 
     state = torch.load(path, weights_only=False, map_location="cpu")  # trusted by the caller
-    from hantr_rl.training.rsl import ENV_STATE_TYPES
-
     state["env_state"] = tree_to_torch(state["env_state"], ENV_STATE_TYPES)
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
@@ -297,9 +300,9 @@ def upgrade(path: str | Path) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hantr_rl.training.checkpoints --trust PATH...``; returns the exit status."""
+    """``python -m training.checkpoints --trust PATH...``; returns the exit status."""
     parser = argparse.ArgumentParser(
-        prog="python -m hantr_rl.training.checkpoints",
+        prog="python -m training.checkpoints",
         description="Rewrite checkpoints of an earlier hantr-rl (pickled) in the format that "
         "loads without running code. Unpickling runs the code a file carries: only for files "
         "you trust.",

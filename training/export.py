@@ -1,6 +1,6 @@
 """Export a training run as a deployable bundle: the sim-to-real contract and the policy.
 
-    python -m hantr_rl.export RUN_DIR [--out DIR]      # default DIR: RUN_DIR/bundle
+    python -m training.export RUN_DIR [--out DIR]      # default DIR: RUN_DIR/bundle
 
 A bundle is a directory (format ``hantr-bundle``, version
 :data:`hantr_rl.contract.FORMAT_VERSION`):
@@ -29,6 +29,10 @@ A bundle is a directory (format ``hantr-bundle``, version
 Every number in the contract comes from the run's own task object (``Locomotion``), never from a
 second copy. The bundle is built in a temporary directory beside the target and renamed into
 place, so a reader never sees a partial bundle.
+
+The numpy policy, the ONNX writer and the contract need only numpy (and onnx); loading a run
+imports the simulator's task and the training modules (:mod:`training.rundir`,
+:mod:`training.rsl` or :mod:`training.brax_ppo`) where it happens, all below this module.
 """
 
 from __future__ import annotations
@@ -53,9 +57,9 @@ from hantr_rl.contract import CONTRACT_FILE
 NUMPY_FILE = "policy.npz"
 ONNX_FILE = "policy.onnx"
 THRESHOLD_FILE = "threshold_model.npz"
-"""The run's learned strike thresholds (:mod:`hantr_rl.training.strikes`), copied as is."""
+"""The run's learned strike thresholds (:mod:`training.strikes`), copied as is."""
 DETECTOR_FILE = strike_detector.DETECTOR_FILE
-"""The run's learned strike detector (:mod:`hantr_rl.training.detectors`), copied as is."""
+"""The run's learned strike detector (:mod:`training.detectors`), copied as is."""
 ONNX_OPSET = 18
 
 
@@ -116,7 +120,7 @@ def rsl_weights(actor: Any) -> dict[str, np.ndarray]:
 
 def brax_weights(params: Any, activation: str, normalized: bool) -> dict[str, np.ndarray]:
     """``policy.npz`` arrays of Brax PPO ``(normalizer, policy, value)`` parameters."""
-    from hantr_rl.training.brax_ppo import ACTOR_OBS_KEY
+    from training.brax_ppo import ACTOR_OBS_KEY
 
     normalizer, policy = params[0], params[1]["params"]
     hidden = policy["MLP_0"]
@@ -266,7 +270,7 @@ def training_policy(
         FileNotFoundError: no such checkpoint (the message lists those there are).
     """
     from envs.locomotion import Locomotion
-    from hantr_rl.training.run import checkpoints, latest_checkpoint, load_run_config
+    from training.rundir import checkpoints, latest_checkpoint, load_run_config
 
     cfg = load_run_config(run_dir)
     task = Locomotion(cfg.env)
@@ -284,7 +288,7 @@ def training_policy(
         import torch
         from tensordict import TensorDict
 
-        from hantr_rl.training.rsl import load_actor
+        from training.rsl import load_actor
 
         actor = load_actor(path, cfg, sizes)
 
@@ -302,7 +306,7 @@ def training_policy(
 
     import jax
 
-    from hantr_rl.training.brax_ppo import load_params, make_inference
+    from training.brax_ppo import load_params, make_inference
 
     _, params = load_params(path)
     policy = make_inference(cfg, sizes, task.action_size)(params, deterministic=True)
@@ -361,13 +365,13 @@ def export_run(run_dir: str | Path, out: str | Path | None = None, overwrite: bo
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m hantr_rl.export RUN_DIR [--out DIR]``."""
+    """``python -m training.export RUN_DIR [--out DIR]``."""
     parser = argparse.ArgumentParser(description="Export a training run as a deployable bundle.")
     parser.add_argument("run_dir")
     parser.add_argument("--out", default=None, help="bundle directory (default RUN_DIR/bundle)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing bundle")
     args = parser.parse_args(argv)
-    from hantr_rl.training.checkpoints import CheckpointError
+    from training.checkpoints import CheckpointError
 
     try:
         out = export_run(args.run_dir, args.out, overwrite=args.overwrite)
