@@ -353,6 +353,10 @@ class Trace:
     done: np.ndarray
     detected: np.ndarray | None
     swinging: np.ndarray | None
+    read_contact: np.ndarray | None
+    """True contacts in the observation each decision was made on (T, N, 6): a strike detected
+    from a reading is judged against the feet as they were at that reading, not after the step
+    it commanded (``contact``, one period later)."""
 
 
 def _yaw(quat: np.ndarray) -> np.ndarray:
@@ -394,8 +398,10 @@ def run_batch(
     fq, feet = task.idx.free_qpos_adr, np.asarray(task.idx.foot_site_id)
     priv = privileged_slices(task)
     rec: dict[str, list[np.ndarray]] = {k: [] for k in Trace.__dataclass_fields__}
+    sl, scale = priv["contact"]
     for _ in range(steps):
         out = controller.act(obs)
+        read_contact = np.asarray(obs["privileged_state"])[:, sl] / scale > 0.5
         res = env.step(out.action)
         # The physics state after the step: for a reset environment the new episode's start,
         # which the fall flag (and truncation at the first fall) keeps out of the metrics.
@@ -405,7 +411,6 @@ def run_batch(
         rec["feet_xy"].append(site_xpos[:, feet, :2].copy())
         rec["feet_z"].append(site_xpos[:, feet, 2].copy())
         p = np.asarray(res.obs["privileged_state"])
-        sl, scale = priv["contact"]
         rec["contact"].append(p[:, sl] / scale > 0.5)
         rec["torque_sq"].append(np.asarray(res.metrics["reward/torques"]))
         rec["fell"].append(np.asarray(res.metrics["fall"]) > 0)
@@ -413,6 +418,7 @@ def run_batch(
         if out.detected is not None:
             rec["detected"].append(out.detected)
             rec["swinging"].append(out.swinging)
+            rec["read_contact"].append(read_contact)
         if res.done.any():
             controller.restart(res.done > 0)
         obs = env.set_command(command)
@@ -471,7 +477,7 @@ def episode_metrics(trace: Trace, warmup: int) -> dict[str, np.ndarray]:
         out["foot_slip"][i] = metrics.foot_slip(col(trace.feet_xy), col(trace.contact), dt)[0]
         if trace.detected is not None:
             st = metrics.strike_stats(
-                col(trace.detected), col(trace.contact), col(trace.swinging), dt
+                col(trace.detected), col(trace.read_contact), col(trace.swinging), dt
             )
             for k in ("precision", "recall", "latency", "midair_stops"):
                 out[k][i] = getattr(st, k)[0]

@@ -4,8 +4,8 @@
 
 Fits the detectors of :mod:`training.detectors` on tripod-gait rollouts with
 detection off (:func:`training.strikes.rollouts`, randomised robots of seed 0, flat
-and 2 and 4 cm rough ground, foottip speeds 0.1 to 0.5 m/s) and scores them, with the fixed
-tables and the Jacobian-scaled threshold (:mod:`hantr_rl.thresholds`), on:
+and 2 and 4 cm rough ground, foottip speeds 0.1 to 0.5 m/s, see :data:`SPEEDS`) and scores them,
+with the fixed tables and the Jacobian-scaled threshold (:mod:`hantr_rl.thresholds`), on:
 
 - held-out draws (seed 1) of the same terrains;
 - a terrain not trained on: the steps, walked up (``init_yaw = 0``, directions within 30 deg
@@ -33,7 +33,11 @@ from hantr_rl.atomic import write_text_atomic
 from training import detectors, strikes
 
 SPEEDS = (0.1, 0.2, 0.3, 0.4, 0.5)
-"""Foottip speeds of every cell [m/s]."""
+"""Foottip speeds of every cell [m/s]. Not Table 6's whole span (to 0.8): from 0.7 m/s on, the
+servos lag so far behind the default gait's targets that no foot touches down inside segment C
+(measured: 0 of 672 periods of C in contact at 0.7 m/s, flat ground, 4 robots), so there is
+nothing for a detector in C to detect, and fitting on those air-only descents made the
+classifier worse at 0.1 to 0.5 m/s (mid-air stops <= 0.05/s in 4 instead of 8 of 20 cells)."""
 TRAIN_TERRAINS = ("flat", "rough_low", "rough_high")
 SHIFTS: dict[str, dict[str, Any]] = {
     "slope_16": {"servo_gain_scale": (2.0, 2.0)},

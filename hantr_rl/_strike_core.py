@@ -78,6 +78,7 @@ SPEED = FEATURE_NAMES.index("foottip_speed")
 """First column of each group of four (one per joint), and of the height and the speed."""
 FEMUR, TIBIA = 2, 3
 """Joints of a leg in the vertical plane of its Femur and Tibia (servo order in the leg)."""
+_FT = slice(FEMUR, TIBIA + 1)  # adjacent: a slice, much cheaper in numpy than a fancy index
 
 SUMMARY_NAMES: tuple[str, ...] = (
     tuple(f"e{k}_{j}" for k in range(HISTORY + 1) for j in (FEMUR, TIBIA))
@@ -148,19 +149,28 @@ def leg_features(
         foottip_speed: commanded foottip speed [m/s], broadcastable to ``...``.
         target_height: foot targets above the nominal support plane (..., 6) [m].
     """
-    present = xp.asarray(present_ticks, dtype=hist.present.dtype)
-    goal = xp.asarray(goal_ticks, dtype=hist.present.dtype)
-    pres_k = [present] + [hist.present[..., k, :] for k in range(HISTORY)]
-    goal_k = [goal] + [hist.goal[..., k, :] for k in range(HISTORY)]
-    errors = [_legs(g - p) for g, p in zip(goal_k, pres_k, strict=True)]
-    dgoal = _legs(goal - goal_k[1])
-    dpresent = [_legs(pres_k[k] - pres_k[k + 1]) for k in range(HISTORY)]
+    dtype = hist.present.dtype
+    present = xp.asarray(present_ticks, dtype=dtype)
+    goal = xp.asarray(goal_ticks, dtype=dtype)
+    # Readings and goals of this and the previous periods, newest first: (..., K, 24), K =
+    # HISTORY + 1. Whole-array operations: on the robot a few large numpy calls cost less than
+    # many small ones.
+    p = xp.concatenate([present[..., None, :], hist.present], axis=-2)
+    g = xp.concatenate([goal[..., None, :], hist.goal], axis=-2)
+    lead = present.shape[:-1]
+
+    def per_leg(x: Any) -> Any:  # (..., K, 24) -> (..., 6, K * 4), period-major per leg
+        k = x.shape[-2]
+        x = x.reshape(lead + (k, spec.NUM_LEGS, _J))
+        return x.swapaxes(-3, -2).reshape(lead + (spec.NUM_LEGS, k * _J))
+
+    errors = per_leg(g - p)
+    dgoal = _legs(goal - hist.goal[..., 0, :])
+    dpresent = per_leg(p[..., :-1, :] - p[..., 1:, :])
     q = _legs((present - spec.AX12_CENTER_TICK) * spec.AX12_RAD_PER_TICK)
-    height = xp.asarray(target_height, dtype=present.dtype)
-    speed = xp.broadcast_to(xp.asarray(foottip_speed, dtype=present.dtype)[..., None], height.shape)
-    return xp.concatenate(
-        errors + [dgoal] + dpresent + [q, height[..., None], speed[..., None]], axis=-1
-    )
+    height = xp.asarray(target_height, dtype=dtype)[..., None]
+    speed = 0.0 * height + xp.asarray(foottip_speed, dtype=dtype)[..., None, None]
+    return xp.concatenate([errors, dgoal, dpresent, q, height, speed], axis=-1)
 
 
 def _group(f: Any, first: int) -> Any:
@@ -178,13 +188,13 @@ def classifier_inputs(xp: Any, features: Any) -> Any:
     inv = 1.0 / _J
     return xp.concatenate(
         [
-            errors[..., (FEMUR, TIBIA)].reshape(lead + (2 * (HISTORY + 1),)),
-            xp.sum(xp.abs(errors), axis=-1) * inv,
-            xp.sum(xp.abs(dgoal), axis=-1, keepdims=True) * inv,
-            xp.sum(xp.abs(steps), axis=-1) * inv,
-            dgoal[..., (FEMUR, TIBIA)],
-            steps[..., 0, (FEMUR, TIBIA)],
-            _group(f, Q)[..., (FEMUR, TIBIA)],
+            errors[..., _FT].reshape(lead + (2 * (HISTORY + 1),)),
+            xp.abs(errors).sum(axis=-1) * inv,
+            xp.abs(dgoal).sum(axis=-1, keepdims=True) * inv,
+            xp.abs(steps).sum(axis=-1) * inv,
+            dgoal[..., _FT],
+            steps[..., 0, _FT],
+            _group(f, Q)[..., _FT],
             f[..., HEIGHT : SPEED + 1],
         ],
         axis=-1,
@@ -204,7 +214,7 @@ def classifier_logit(xp: Any, params: dict[str, Any], features: Any) -> Any:
 def mlp_logit(xp: Any, params: dict[str, Any], inputs: Any) -> Any:
     """The MLP of :func:`classifier_logit` on its inputs (..., :data:`NUM_SUMMARY`)."""
     h = (inputs - params["mean"]) / params["std"]
-    layers = sum(1 for k in params if k.startswith("w"))
+    layers = sum(k[0] == "w" for k in params)
     for i in range(layers):
         h = h @ params[f"w{i}"] + params[f"b{i}"]
         if i < layers - 1:

@@ -187,6 +187,10 @@ def test_constant_learned_thresholds_reproduce_the_fixed_table() -> None:
     )
     np.testing.assert_array_equal(learned.detected, fixed.detected)
     np.testing.assert_allclose(learned.torso_xy, fixed.torso_xy, atol=1e-9)
+    # A strike is scored against the feet at the reading it came from: the contact recorded
+    # after the previous step, not after the step the strike commanded (no episode ended here).
+    assert not fixed.done.any()
+    np.testing.assert_array_equal(fixed.read_contact[1:], fixed.contact[:-1])
 
 
 def test_residual_bundle_walks_its_gait(tmp_path: Path) -> None:

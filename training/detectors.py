@@ -354,3 +354,23 @@ def fit_and_choose(
 
     best = max(learned, key=merit)
     return learned[best], rows
+
+
+def summary_lines(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per cell and detector of :func:`score_rows`' rows: means over the speeds."""
+    out = []
+    cells = list(dict.fromkeys(r["cell"] for r in rows))
+    names = list(dict.fromkeys(r["detector"] for r in rows))
+    for cell in cells:
+        for name in names:
+            mine = [r for r in rows if r["cell"] == cell and r["detector"] == name]
+
+            def mean(key: str, rows: list[dict[str, Any]] = mine) -> float:
+                values = [r[key] for r in rows if np.isfinite(r[key])]
+                return float(np.mean(values)) if values else float("nan")
+
+            out.append(
+                f"{cell:>10} {name:>13}: F1 {mean('f1'):.2f} ({mean('f1_worst_leg'):.2f}), "
+                f"delay {1e3 * mean('delay_median'):.0f} ms, mid-air {mean('midair_per_s'):.2f}/s"
+            )
+    return out

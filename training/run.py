@@ -16,7 +16,7 @@ from pathlib import Path
 
 from hantr_rl.config import ConfigError
 from hantr_rl.contract import CONTRACT_FILE
-from training import export, strikes
+from training import detectors, export, strikes
 from training.checkpoints import CheckpointError
 from training.config import TrainConfig
 from training.rundir import (
@@ -174,6 +174,13 @@ def _run_step(
             print(f"strike thresholds fitted ({path}); held-out, learned (Table 6):")
             for line in strikes.summary_lines(report["held_out"]):
                 print("  " + line)
+            if "detector" in report:
+                print(
+                    f"strike detector fitted ({report['detector']}); held-out F1 (worst leg) / "
+                    "median delay / mid-air stops per s, mean over the speeds:"
+                )
+                for line in detectors.summary_lines(report["detectors_held_out"]):
+                    print("  " + line)
     elif step == "export":
         export.export_run(run_dir, run_dir / BUNDLE_DIR, overwrite=True)
     else:  # pragma: no cover - STEPS is closed
