@@ -4,7 +4,7 @@
 
 Fits the detectors of :mod:`training.detectors` on tripod-gait rollouts with
 detection off (:func:`training.strikes.rollouts`, randomised robots of seed 0, flat
-and 2 and 4 cm rough ground, foottip speeds 0.1 to 0.5 m/s, see :data:`SPEEDS`) and scores them,
+and 2 and 4 cm rough ground, foottip speeds 0.1 to 0.8 m/s, see :data:`SPEEDS`) and scores them,
 with the fixed tables and the Jacobian-scaled threshold (:mod:`hantr_rl.thresholds`), on:
 
 - held-out draws (seed 1) of the same terrains;
@@ -32,12 +32,14 @@ from hantr_rl import thresholds as th
 from hantr_rl.atomic import write_text_atomic
 from training import detectors, strikes
 
-SPEEDS = (0.1, 0.2, 0.3, 0.4, 0.5)
-"""Foottip speeds of every cell [m/s]. Not Table 6's whole span (to 0.8): from 0.7 m/s on, the
-servos lag so far behind the default gait's targets that no foot touches down inside segment C
-(measured: 0 of 672 periods of C in contact at 0.7 m/s, flat ground, 4 robots), so there is
-nothing for a detector in C to detect, and fitting on those air-only descents made the
-classifier worse at 0.1 to 0.5 m/s (mid-air stops <= 0.05/s in 4 instead of 8 of 20 cells)."""
+SPEEDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+"""Foottip speeds of every cell [m/s]: Table 6's span. From 0.7 m/s on the servos lag so far
+behind the default gait's targets that no foot touches down inside segment C (measured: 0 of
+672 periods of C in contact at 0.7 m/s, flat ground, 4 robots): there is nothing to detect in
+C, and a detector must learn to hold off there. The benchmark's gait at 0.3 m/s body speed
+swings its feet at 0.75 m/s; fitted only on 0.1 to 0.5 m/s, the classifier stopped legs in
+mid-air 7 to 8.5 times a second there (docs/strike_detection.md). The price, measured: at 0.1
+to 0.5 m/s, mid-air stops <= 0.05/s in 4 instead of 8 of 20 cells."""
 TRAIN_TERRAINS = ("flat", "rough_low", "rough_high")
 SHIFTS: dict[str, dict[str, Any]] = {
     "slope_16": {"servo_gain_scale": (2.0, 2.0)},

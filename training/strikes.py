@@ -55,9 +55,10 @@ class StrikeFitConfig:
 
     enabled: bool = True
     """Fit thresholds after the policy and put them into the bundle."""
-    foottip_speeds: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5)
-    """Foottip speeds of the data [m/s]. Table 6 spans 0.1 to 0.8, but from 0.7 m/s no foot of
-    the default gait touches down inside segment C (``experiments.detectors.SPEEDS``)."""
+    foottip_speeds: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+    """Foottip speeds of the data [m/s], Table 6's span: from 0.7 m/s no foot of the default gait
+    touches down inside segment C, and the detector must learn to hold off there
+    (``experiments.detectors.SPEEDS``)."""
     terrains: tuple[str, ...] = ("flat", "rough_low", "rough_high")
     """Terrains of the data, from :data:`TERRAIN_OPTIONS` (2 and 4 cm rough ground)."""
     directions: int = 4
