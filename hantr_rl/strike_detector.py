@@ -158,20 +158,21 @@ def _check_layers(arrays: dict[str, np.ndarray]) -> None:
         raise ValueError(f"the classifier's last layer must have 1 output, got {width}")
 
 
-class DetectorRunner:
-    """A detector with its history of readings, for a robot or a batch of robots.
+class FeatureTracker:
+    """The detectors' features each period, with the history of readings they need.
+
+    One owner of the history rule (a start or a reset repeats the first reading), shared by the
+    robot's :class:`DetectorRunner` and the fitting data (:func:`training.detectors.
+    from_rollout`), so the features a detector is fitted on are those it sees on the robot.
 
     Args:
-        detector: the fitted detector.
         batch_shape: leading shape of the readings, ``()`` for one robot, ``(N,)`` for a batch.
     """
 
-    def __init__(self, detector: StrikeDetector, batch_shape: tuple[int, ...] = ()) -> None:
-        self.detector = detector
+    def __init__(self, batch_shape: tuple[int, ...] = ()) -> None:
         self.batch_shape = tuple(batch_shape)
         self._hist: _core.History | None = None
         self._fresh = np.ones(self.batch_shape, bool)  # no history yet: start from this reading
-        self.last_score: np.ndarray | None = None
 
     def reset(self, where: np.ndarray | None = None) -> None:
         """Forget the history (of the robots where ``where`` (batch) is true; all if None)."""
@@ -180,14 +181,14 @@ class DetectorRunner:
         else:
             self._fresh |= np.asarray(where, bool).reshape(self.batch_shape)
 
-    def step(
+    def features(
         self,
         present_ticks: np.ndarray,
         goal_ticks: np.ndarray,
         foottip_speed: np.ndarray | float,
         target_height: np.ndarray,
     ) -> np.ndarray:
-        """Which legs struck this period (batch + (6,)) bool; then remember this reading.
+        """This period's features (batch + (6, F)); then remember this reading.
 
         Args:
             present_ticks: readings (batch + (24,)) [ticks].
@@ -215,7 +216,39 @@ class DetectorRunner:
         else:
             hist = self._hist
         feats = _core.leg_features(np, hist, present, goal, foottip_speed, target_height)
-        self.last_score = self.detector.score(feats)
         self._hist = _core.push_history(np, hist, present, goal)
         self._fresh[...] = False
+        return feats
+
+
+class DetectorRunner:
+    """A detector with its history of readings, for a robot or a batch of robots.
+
+    Args:
+        detector: the fitted detector.
+        batch_shape: leading shape of the readings, ``()`` for one robot, ``(N,)`` for a batch.
+    """
+
+    def __init__(self, detector: StrikeDetector, batch_shape: tuple[int, ...] = ()) -> None:
+        self.detector = detector
+        self.tracker = FeatureTracker(batch_shape)
+        self.last_score: np.ndarray | None = None
+
+    def reset(self, where: np.ndarray | None = None) -> None:
+        """Forget the history (of the robots where ``where`` (batch) is true; all if None)."""
+        self.tracker.reset(where)
+
+    def step(
+        self,
+        present_ticks: np.ndarray,
+        goal_ticks: np.ndarray,
+        foottip_speed: np.ndarray | float,
+        target_height: np.ndarray,
+    ) -> np.ndarray:
+        """Which legs struck this period (batch + (6,)) bool.
+
+        The arguments are those of :meth:`FeatureTracker.features`.
+        """
+        feats = self.tracker.features(present_ticks, goal_ticks, foottip_speed, target_height)
+        self.last_score = self.detector.score(feats)
         return self.last_score > 0.0

@@ -32,7 +32,7 @@ import numpy as np
 from hantr_rl import _strike_core as _core
 from hantr_rl import gait_np, metrics, spec
 from hantr_rl import thresholds as th
-from hantr_rl.strike_detector import DETECTOR_FILE, StrikeDetector
+from hantr_rl.strike_detector import DETECTOR_FILE, FeatureTracker, StrikeDetector
 
 __all__ = ["DETECTOR_FILE", "DetectorData", "fit_and_choose", "fit_classifier", "fit_dynamic"]
 
@@ -91,16 +91,10 @@ def from_rollout(r: Any, speed: np.ndarray) -> DetectorData:
     t_len, n = present.shape[:2]
     speed = np.broadcast_to(np.asarray(speed, float), (n,))
     feats = np.empty((t_len, n, spec.NUM_LEGS, _core.NUM_FEATURES))
-    hist = _core.start_history(np, present[0], goal[0])
+    tracker = FeatureTracker((n,))  # the robot's own history rule, resets included
     for t in range(t_len):
-        if t > 0:  # an episode that ended restarts the history, as the runner's reset does
-            start = _core.start_history(np, present[t], goal[t])
-            keep = np.asarray(r.done[t - 1], bool)[:, None, None]
-            hist = _core.History(
-                np.where(keep, start.present, hist.present), np.where(keep, start.goal, hist.goal)
-            )
-        feats[t] = _core.leg_features(np, hist, present[t], goal[t], speed, r.target_height[t])
-        hist = _core.push_history(np, hist, present[t], goal[t])
+        feats[t] = tracker.features(present[t], goal[t], speed, r.target_height[t])
+        tracker.reset(np.asarray(r.done[t], bool))
     previous = np.concatenate([present[:1], present[:-1]], axis=0)
     restarted = np.concatenate([np.ones((1, n), bool), np.asarray(r.done[:-1], bool)], axis=0)
     previous = np.where(restarted[..., None], present, previous)
