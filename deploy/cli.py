@@ -159,6 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--direction", type=float, default=0.0, help="tripod gait direction of travel [deg]"
     )
     ap.add_argument(
+        "--yaw-rate",
+        type=float,
+        default=0.0,
+        help="tripod gait turning rate [rad/s], counter-clockwise (0: the thesis's straight gait)",
+    )
+    ap.add_argument(
         "--thresholds",
         type=Path,
         help="tripod gait: learned strike thresholds instead of the fixed ones made for the loop"
@@ -253,6 +259,7 @@ def _controller(
         # The strike thresholds made for the loop the gait runs on (Table 6 on the thesis's).
         params = gait_np.GaitParams(
             direction=math.radians(args.direction),
+            yaw_rate=args.yaw_rate,
             control_period=1.0 / rate,
             strike_table=args.bus_schedule or "runtime",
         )

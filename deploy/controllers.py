@@ -372,7 +372,7 @@ class PolicyController:
             self._table6 = gait_np.follows_table6(c.gait)
             self.gait_state = gait_np.init_state(self._gait_base)
             self.gait_goal = np.asarray(self.gait_state.q_goal, dtype=float)
-            self._walking: tuple[tuple[float, float], Any] | None = None  # see _gait_arrays
+            self._walking: tuple[tuple[float, ...], Any] | None = None  # see _gait_arrays
         elif detector is not None:
             raise ValueError(
                 f"a strike detector needs a residual policy's gait; this bundle's action mode is "
@@ -410,7 +410,9 @@ class PolicyController:
         """
         gait = None
         if self._gait is not None:
-            arrays = self._gait_arrays(np.asarray(inp.command, dtype=float)[:2])
+            arrays = self._gait_arrays(
+                sim2real.gait_command(self.contract, np.asarray(inp.command, dtype=float))
+            )
             fired = None
             if self._detector is not None:
                 fired = self._detector.step(
@@ -432,15 +434,15 @@ class PolicyController:
             inp.reading.present_ticks, inp.goal_ticks, self.last_action, inp.command, gait
         )
 
-    def _gait_arrays(self, command_xy: np.ndarray) -> Any:
-        """The gait set to walk at ``command_xy`` (vx, vy) [m/s]: ``gait_np.command_arrays``.
+    def _gait_arrays(self, command: np.ndarray) -> Any:
+        """The gait set to walk at ``command`` (:func:`hantr_rl.contract.gait_command`).
 
         A pure function of the command, which rarely changes: kept until the command does (a
         tenth of the gait's period otherwise).
         """
-        key = (float(command_xy[0]), float(command_xy[1]))
+        key = tuple(float(c) for c in command)
         if self._walking is None or self._walking[0] != key:
-            arrays = self._gait.command_arrays(self._gait_base, command_xy, self._table6)
+            arrays = self._gait.command_arrays(self._gait_base, command, self._table6)
             self._walking = (key, arrays)
         return self._walking[1]
 

@@ -85,16 +85,52 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class CommandConfig:
-    """Velocity commands: any direction of travel (the robot has none preferred)."""
+    """Velocity commands: a mixture that covers slow, fast, lateral and turning walking.
+
+    The direction of travel is uniform on the circle (the robot has none preferred, so lateral
+    and backward walking are as common as forward). The speed is drawn from a mixture: with
+    ``slow_probability`` uniform on ``[min_speed, slow_speed]``, otherwise uniform on
+    ``[min_speed, max_speed]`` (the slow band ends at ``max_speed`` where that is lower), so slow
+    walking (the benchmark's 0.15 m/s) is common rather
+    than rare (a speed uniform on the disc, the former rule, put 18 % of commands below 0.15
+    m/s; this mixture puts half there with the defaults). With ``turn_probability`` a command
+    also turns, its yaw rate uniform on ``[-max_yaw_rate, max_yaw_rate]``; otherwise it walks
+    straight (yaw rate 0), as the benchmark commands. With ``zero_probability`` the robot is
+    told to stand.
+    """
 
     max_speed: float = 0.35
-    """Largest commanded planar speed [m/s]; the heading is uniform on the circle."""
+    """Largest commanded planar speed [m/s]."""
+    min_speed: float = 0.05
+    """Smallest commanded planar speed of a walking command [m/s]."""
+    slow_speed: float = 0.2
+    """Upper end of the slow band [m/s]."""
+    slow_probability: float = 0.5
+    """Probability that a walking command's speed is drawn from the slow band [-]."""
     max_yaw_rate: float = 0.5
     """Largest commanded yaw rate [rad/s]."""
+    turn_probability: float = 0.3
+    """Probability that a command turns [-]."""
     zero_probability: float = 0.1
     """Probability of a standing-still command [-]."""
     resample_time: float = 5.0
     """Commands are resampled this often within an episode [s]."""
+
+    def __post_init__(self) -> None:
+        """Validate on the host, with messages that say what to fix."""
+        if not 0.0 <= self.min_speed <= min(self.slow_speed, self.max_speed):
+            raise ValueError(
+                "command speeds must satisfy 0 <= min_speed <= slow_speed and max_speed, got "
+                f"min_speed={self.min_speed}, slow_speed={self.slow_speed}, "
+                f"max_speed={self.max_speed} [m/s]"
+            )
+        if self.max_yaw_rate < 0.0:
+            raise ValueError(f"command.max_yaw_rate must be >= 0, got {self.max_yaw_rate}")
+        for name in ("slow_probability", "turn_probability", "zero_probability"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"command.{name} must be in [0, 1], got {getattr(self, name)}")
+        if not self.resample_time > 0.0:
+            raise ValueError(f"command.resample_time must be > 0, got {self.resample_time}")
 
 
 @dataclass(frozen=True)
@@ -172,6 +208,14 @@ class LocomotionConfig:
     """The tripod gait under a ``residual`` policy. Its direction of travel and foottip speed
     follow the velocity command (:func:`hantr_rl.gait.command_arrays`) and its control period
     is the task's ``ctrl_dt``; strike detection reads the same bus readings the actor does."""
+    gait_turns: bool = False
+    """``residual``: the gait under the policy also turns at the command's yaw rate
+    (``GaitParams.yaw_rate``, :func:`hantr_rl.contract.gait_command`); off, it walks straight and
+    turning is the policy's. Off by default, by measurement: the one default run trained with it
+    on (2026-12-23) was less steady on the benchmark's straight commands than the same recipe
+    with it off (flat, 0.3 m/s: height std 3.75 mm and 11.4 body lifts in 10 s, against 1.16 mm
+    and 1.25; it was steadier on the steps; docs/training.md). One run each: seed variance is not
+    yet separated."""
     cable_safe: bool = True
     """Clip Coxa goals to +-90 deg (the real robot's cable limit)."""
     use_imu: bool = True
@@ -359,6 +403,7 @@ class Locomotion:
             max_yaw_rate=cfg.command.max_yaw_rate,
             gait_frequency=cfg.gait_frequency,
             gait=self.gait_params if self.residual else None,
+            gait_turns=self.residual and cfg.gait_turns,
             bus_schedule=self.schedule,
         )
         """What the actor observes and how actions become goals: the sim-to-real contract that
@@ -545,12 +590,18 @@ class Locomotion:
         return info, qpos, qvel
 
     def sample_command(self, rng: jax.Array) -> jax.Array:
-        """A velocity command (vx, vy, yaw rate) in the torso frame [m/s, m/s, rad/s]."""
+        """A velocity command (vx, vy, yaw rate) in the torso frame [m/s, m/s, rad/s].
+
+        Drawn from :class:`CommandConfig`'s mixture (pure; one key, one command).
+        """
         c = self.config.command
-        k_dir, k_speed, k_yaw, k_zero = jax.random.split(rng, 4)
+        k_dir, k_band, k_speed, k_turn, k_yaw, k_zero = jax.random.split(rng, 6)
         heading = jax.random.uniform(k_dir, (), minval=-math.pi, maxval=math.pi)
-        speed = c.max_speed * jnp.sqrt(jax.random.uniform(k_speed, ()))
+        slow = min(c.slow_speed, c.max_speed)
+        top = jnp.where(jax.random.uniform(k_band, ()) < c.slow_probability, slow, c.max_speed)
+        speed = c.min_speed + (top - c.min_speed) * jax.random.uniform(k_speed, ())
         yaw = jax.random.uniform(k_yaw, (), minval=-c.max_yaw_rate, maxval=c.max_yaw_rate)
+        yaw = jnp.where(jax.random.uniform(k_turn, ()) < c.turn_probability, yaw, 0.0)
         cmd = jnp.array([speed * jnp.cos(heading), speed * jnp.sin(heading), yaw])
         return jnp.where(jax.random.uniform(k_zero, ()) < c.zero_probability, 0.0, cmd)
 
@@ -651,7 +702,9 @@ class Locomotion:
         if self.residual:
             # The gait's period runs on this reading, as the robot's runtime runs it; the
             # actor sees the targets its residual will be added to in the next control().
-            g_arrays = _gait_core.command_arrays(jnp, self.gait_base, cmd[:2], self._gait_table6)
+            g_arrays = _gait_core.command_arrays(
+                jnp, self.gait_base, sim2real.gait_command(self.contract, cmd), self._gait_table6
+            )
             gait_state, _, _ = gait.step(g_arrays, info["gait"], ticks, goal_ticks)
             seg = gait_state.segment
             swing = (seg == gait.RISE) | (seg == gait.TRAVEL) | (seg == gait.DESCEND)

@@ -9,9 +9,9 @@ the viewer's ``MjData``; it needs no display, so it runs, and is tested, headles
 :mod:`envs.play` puts it in ``mujoco.viewer``.
 
 :class:`SteeredGait` is the benchmark's :class:`~experiments.compare.GaitController` walking at
-the live command: the gait's direction and foottip speed follow (vx, vy) through
-:func:`hantr_rl.gait.command_arrays`, the function the residual action mode and the robot's
-runtime use; it does not turn.
+the live command: the gait's direction, foottip speed and yaw rate follow (vx, vy, yaw rate)
+through :func:`hantr_rl.gait.command_arrays`, the function the residual action mode and the
+robot's runtime use.
 """
 
 from __future__ import annotations
@@ -108,9 +108,10 @@ def apply_key(command: Sequence[float], key: int, limits: CommandConfig) -> tupl
 class SteeredGait(GaitController):
     """The benchmark's :class:`~experiments.compare.GaitController`, walking at a live command.
 
-    Each period :meth:`steer` sets the gait's direction of travel and foottip speed from (vx, vy)
-    with :func:`hantr_rl.gait.command_arrays`, the function through which the residual action
-    mode and the robot's runtime derive a gait from a command; everything else is the parent's.
+    Each period :meth:`steer` sets the gait's direction of travel, foottip speed and yaw rate
+    from (vx, vy, yaw rate) with :func:`hantr_rl.gait.command_arrays`, the function through
+    which the residual action mode and the robot's runtime derive a gait from a command;
+    everything else is the parent's.
     """
 
     def start(self, env: BatchLocomotion, speeds: np.ndarray) -> None:
@@ -120,9 +121,9 @@ class SteeredGait(GaitController):
         table6 = gait.follows_table6(self.policy.params[0])
         self._command = jax.jit(jax.vmap(functools.partial(gait.command_arrays, table6=table6)))
 
-    def steer(self, command_xy: np.ndarray) -> None:
-        """Walk at the body velocity (vx, vy) [m/s], (N, 2), from the next :meth:`act` on."""
-        self.policy.arrays = self._command(self._base, jax.numpy.asarray(command_xy))
+    def steer(self, command: np.ndarray) -> None:
+        """Walk at (vx, vy, yaw rate) [m/s, m/s, rad/s], (N, 3), from the next :meth:`act` on."""
+        self.policy.arrays = self._command(self._base, jax.numpy.asarray(command))
 
     @property
     def threshold_ticks(self) -> np.ndarray:
@@ -210,7 +211,7 @@ class PlaySession:
         self.obs = self.env.set_command(self.command)
         controller.start(self.env, np.array([START_SPEED]))
         if isinstance(controller, SteeredGait):
-            controller.steer(self.command[None, :2])
+            controller.steer(self.command[None])
         self.time = 0.0
         self.last = self._status(StepOut(np.zeros((1, task.action_size))), self.obs)
 
@@ -240,7 +241,7 @@ class PlaySession:
         """
         self._push[0] = 0.0 if push is None else push
         if isinstance(self.controller, SteeredGait):
-            self.controller.steer(self.command[None, :2])
+            self.controller.steer(self.command[None])
         obs = self.obs
         out = self.controller.act(obs)
         res = self.env.step(out.action)
@@ -303,11 +304,10 @@ class PlaySession:
         s = self.last
         rate = "" if realtime is None else f" ({realtime:.2f}x real time)"
         c, v = s.command, s.velocity
-        turn = " (the gait does not turn)" if isinstance(self.controller, SteeredGait) else ""
         head = (
             "controller\ncommand\nmeasured\ntime\nkeys",
             f"{self.controller.name}, {self.dt * 1e3:.0f} ms loop\n"
-            f"vx {c[0]:+.2f}  vy {c[1]:+.2f} m/s  yaw {c[2]:+.2f} rad/s{turn}\n"
+            f"vx {c[0]:+.2f}  vy {c[1]:+.2f} m/s  yaw {c[2]:+.2f} rad/s\n"
             f"vx {v[0]:+.2f}  vy {v[1]:+.2f} m/s\n"
             f"{s.time:.1f} s{rate}, falls {s.falls}\n"
             "arrows vx vy, Home/End yaw, Space stop, Backspace restart",

@@ -2,7 +2,7 @@
 
     python -m envs.render --out out/rollout.gif [--terrain rough] [--seconds 6]
         [--command 0.2,0,0] [--policy tripod|tripod-non-adaptive|standing|sine|tripod-sine]
-        [--width 480 --height 360]
+        [--bundle deploy/pretrained/default] [--width 480 --height 360]
         [--fps 25] [--camera free|track] [--seed 0] [--set key=value ...]
 
 runs one environment of the CPU backend (:class:`envs.batch_env.BatchLocomotion`) under a policy,
@@ -18,6 +18,10 @@ Pieces reusable for any policy's rollout, on either backend:
   ``state.pipeline_state.qpos`` stacked over time;
 - :func:`render_rollout` does both (or only the second, given a trajectory or a ``qpos`` array)
   and writes the file with :func:`write_animation`.
+
+``--bundle DIR`` renders an exported policy bundle instead (:class:`BundlePolicy`: the robot's
+own numpy network, on the task its contract describes, :func:`envs.contract_task.task_config`),
+e.g. the pre-trained ``deploy/pretrained/default``.
 
 Policies (:func:`demo_policy`): ``tripod`` (the default) and ``tripod-non-adaptive`` run the
 thesis's seamless tripod gait (:mod:`envs.gait_policy`) in the command's direction; the demo
@@ -85,6 +89,7 @@ import numpy as np  # noqa: E402
 from deploy.cli import parse_command  # noqa: E402
 from envs import hantr_model  # noqa: E402
 from envs.batch_env import BatchLocomotion  # noqa: E402
+from envs.contract_task import check_contract, task_config  # noqa: E402
 from envs.locomotion import Locomotion, LocomotionConfig, default_config  # noqa: E402
 from hantr_rl import kinematics_np, spec  # noqa: E402
 from hantr_rl.config import override, parse_overrides  # noqa: E402
@@ -93,6 +98,7 @@ __all__ = [
     "CAMERA_FREE",
     "DEMO_POLICIES",
     "BodyBobDemo",
+    "BundlePolicy",
     "OffscreenGLError",
     "Policy",
     "RenderResult",
@@ -155,8 +161,8 @@ class GaitDemo:
     Args:
         task: a task with ``action_mode="joint_absolute"``.
         num_envs: number of environments.
-        command: (vx, vy, yaw rate) [m/s, m/s, rad/s]; the yaw rate is ignored (the gait
-            does not turn).
+        command: (vx, vy, yaw rate) [m/s, m/s, rad/s]; the gait turns at the yaw rate
+            (:attr:`hantr_rl.gait.GaitParams.yaw_rate`).
         mode: ``"adaptive"`` or ``"non_adaptive"``.
     """
 
@@ -173,6 +179,7 @@ class GaitDemo:
             math.hypot(vx, vy),
             mode=mode,
             direction=math.atan2(vy, vx),
+            yaw_rate=float(command[2]) if len(command) > 2 else 0.0,
             control_period=task.config.ctrl_dt,
         )
         self.policy = GaitPolicy(task, params, num_envs)
@@ -182,6 +189,23 @@ class GaitDemo:
         """The gait's (N, 24) servo goals [rad] for the current observations."""
         action, self.state, _ = self.policy.act(obs["state"], self.state)
         return action
+
+
+class BundlePolicy:
+    """An exported policy bundle as a render policy: its mean action, clipped as its contract says.
+
+    Args:
+        bundle: a loaded bundle (:func:`deploy.bundle.load_bundle`); the environment must be
+            configured by its contract (:func:`envs.contract_task.task_config`).
+    """
+
+    def __init__(self, bundle: Any) -> None:
+        self.bundle = bundle
+
+    def __call__(self, obs: Mapping[str, np.ndarray], t: float) -> np.ndarray:
+        """The (N, A) actions of the bundle's network for the current observations."""
+        lo, hi = self.bundle.contract.action_clip
+        return np.clip(self.bundle.policy(obs["state"]), lo, hi).astype(np.float32)
 
 
 class StandingDemo:
@@ -823,9 +847,10 @@ def _build_config(args: argparse.Namespace) -> LocomotionConfig:
         "randomization.enabled": False,
         "episode_length": max(cfg.episode_length, n_steps),
     }
-    if args.policy in GAIT_POLICIES:
+    if args.policy in GAIT_POLICIES and args.bundle is None:
         base["action_mode"] = "joint_absolute"
-    return override(cfg, {**base, **parse_overrides(args.set)})
+    cfg = override(cfg, {**base, **parse_overrides(args.set)})
+    return cfg if args.bundle is None else task_config(cfg, args.bundle.contract)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -844,6 +869,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="vx,vy,yaw_rate in the torso frame [m/s, m/s, rad/s]",
     )
     parser.add_argument("--policy", default="tripod", choices=DEMO_POLICIES + tuple(GAIT_POLICIES))
+    parser.add_argument(
+        "--bundle",
+        type=Path,
+        default=None,
+        help="render an exported policy bundle instead of --policy, e.g. deploy/pretrained/default",
+    )
     parser.add_argument("--width", type=int, default=480, help="[px]")
     parser.add_argument("--height", type=int, default=360, help="[px]")
     parser.add_argument("--fps", type=float, default=25.0, help="frames per second")
@@ -868,10 +899,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="task config overrides, e.g. ctrl_dt=0.04 randomization.enabled=true",
     )
     args = parser.parse_args(argv)
+    if args.bundle is not None:
+        from deploy.bundle import BundleError, load_bundle
+
+        try:
+            args.bundle = load_bundle(args.bundle, backend="numpy")
+        except BundleError as e:
+            parser.error(str(e))
 
     cfg = _build_config(args)
     env = BatchLocomotion(1, config=cfg, nthread=1, seed=args.seed)
-    policy = demo_policy(args.policy, env.task, 1, args.command, args.step_frequency)
+    if args.bundle is not None:
+        check_contract(args.bundle.contract, env.task)
+        policy: Policy = BundlePolicy(args.bundle)
+        name = f"bundle {args.bundle.path}"
+    else:
+        policy = demo_policy(args.policy, env.task, 1, args.command, args.step_frequency)
+        name = f"policy {args.policy}"
     try:
         result = render_rollout(
             env,
@@ -891,7 +935,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     disp = result.displacement
     print(
         f"wrote {result.path} ({len(result.frames)} frames, {args.width}x{args.height}, "
-        f"{args.fps:g} fps, {traj.duration:.2f} s, policy {args.policy}, terrain {args.terrain}, "
+        f"{args.fps:g} fps, {traj.duration:.2f} s, {name}, terrain {args.terrain}, "
         f"command {args.command})"
     )
     speed = result.distance / traj.duration if traj.duration > 0 else 0.0

@@ -53,8 +53,9 @@ from typing import Any
 import numpy as np
 
 from envs.batch_env import BatchLocomotion
+from envs.contract_task import check_contract, task_config
 from envs.gait_policy import GaitPolicy, privileged_slices
-from envs.locomotion import CommandConfig, Locomotion, LocomotionConfig
+from envs.locomotion import CommandConfig, LocomotionConfig
 from experiments import _report
 from hantr_rl import gait, metrics, spec
 from hantr_rl.gait import GaitParams
@@ -259,29 +260,8 @@ class LearnedController(Controller):
         self.contract = self.bundle.contract
 
     def config(self, base: LocomotionConfig) -> LocomotionConfig:
-        """The task as the contract describes it: period, actions, command scales, IMU."""
-        c = self.contract
-        mode = c.action_mode
-        scale = (
-            {"joint_action_scale": c.action_scale}
-            if mode == "joint"
-            else {"foottip_action_scale": c.action_scale}
-            if mode in ("foottip", "residual")
-            else {}
-        )
-        if mode == "residual":  # the gait under the policy, as exported
-            scale["gait"] = c.gait
-        return dataclasses.replace(
-            base,
-            ctrl_dt=c.control_period,
-            action_mode=mode,
-            use_imu=c.needs_imu,
-            gait_frequency=c.gait_frequency,
-            command=dataclasses.replace(
-                base.command, max_speed=c.max_speed, max_yaw_rate=c.max_yaw_rate
-            ),
-            **scale,
-        )
+        """The task as the contract describes it (:func:`envs.contract_task.task_config`)."""
+        return task_config(base, self.contract)
 
     def start(self, env: BatchLocomotion, speeds: np.ndarray) -> None:
         """Check that the simulated task matches the contract the policy was exported with."""
@@ -306,29 +286,6 @@ class ZeroResidualController(LearnedController):
         """Zero residuals: the gait's own targets."""
         n = obs["state"].shape[0]
         return StepOut(np.zeros((n, self.contract.action_size), np.float32))
-
-
-def check_contract(contract: Any, task: Locomotion) -> None:
-    """Raise ``ValueError`` unless ``task`` observes and acts as the bundle's contract says."""
-    ours = [(s.name, s.size, float(s.scale)) for s in task.observation_layout()]
-    theirs = [(s.name, s.size, float(s.scale)) for s in contract.segments]
-    if ours != theirs:
-        raise ValueError(
-            f"the bundle's observation layout {theirs} differs from the task's {ours}: export the "
-            "bundle again with this version of hantr-rl"
-        )
-    home = np.asarray(task.home_q).reshape(-1)
-    if not np.allclose(contract.default_pose, home, atol=1e-9):
-        raise ValueError("the bundle's default pose differs from the task's home pose")
-    if contract.action_mode == "residual" and contract.gait != task.gait_params:
-        raise ValueError(
-            f"the bundle's gait {contract.gait} differs from the task's {task.gait_params}"
-        )
-    if contract.action_size != task.action_size:
-        raise ValueError(
-            f"the bundle acts with {contract.action_size} numbers, the task takes "
-            f"{task.action_size}"
-        )
 
 
 # --------------------------------------------------------------------------------------------

@@ -34,6 +34,11 @@ The gait, in the torso frame R0 (z up), the direction of travel ``d`` an angle i
 - Support legs (S and J) translate the support polygon against ``d`` at the speed that moves it
   one stride per nominal swing, as far as the workspace allows: a step that would put any support
   leg outside its workspace (IKT not OK, or outside the cable-safe joint limits) is not taken.
+- Turning (``yaw_rate`` non-zero; not in the thesis, whose gait walks straight): the support legs
+  also turn the polygon about R0's z axis at ``-yaw_rate``, and a swinging leg touches down where
+  its footprint is turned by half the stride's turn (``yaw_rate`` times the nominal swing time
+  over two, at most :data:`MAX_HALF_TURN`) and shifted by half the stride, with segment C's
+  backstep against that leg's own travel. At ``yaw_rate = 0`` this is the straight gait exactly.
 - The stride ends, and the tripods swap, when every swinging leg has joined the support set
   (struck, or finished C). The first stride starts from the nominal footprints, tripod
   ``spec.TRIPODS[1]`` swinging (Table 7).
@@ -130,6 +135,10 @@ class GaitParams:
         foottip_speed: speed of a swinging foottip along its segments [m/s]; also selects the
             Table 6 threshold.
         direction: direction of travel, angle in the R0 xy plane from x [rad].
+        yaw_rate: the body's turning rate about R0's z axis [rad/s], counter-clockwise positive
+            (0: the thesis's straight gait); see the module docstring. The nominal trajectory's
+            reachability is checked for the straight gait only: a turning leg whose target
+            leaves the workspace keeps its previous goal, as any leg does.
         body_height: torso origin above the support plane [m]; ``None``: the home pose's.
         stance_radius: radial distance of the nominal footprints from the torso axis [m];
             ``None``: the home pose's.
@@ -163,6 +172,7 @@ class GaitParams:
     descent_backstep: float = 0.01
     foottip_speed: float = 0.3
     direction: float = 0.0
+    yaw_rate: float = 0.0
     body_height: float | None = None
     stance_radius: float | None = None
     threshold_ticks: float | None = None
@@ -209,6 +219,7 @@ class GaitParams:
         )
         need(num("foottip_speed") > 0.0, f"foottip_speed must be > 0 m/s, got {self.foottip_speed}")
         num("direction")
+        num("yaw_rate")
         need(
             num("control_period") > 0.0,
             f"control_period must be > 0 s, got {self.control_period}",
@@ -356,6 +367,7 @@ class GaitArrays(NamedTuple):
     descent_backstep: Any
     foottip_speed: Any
     direction: Any
+    yaw_rate: Any
     threshold_ticks: Any
     threshold_table: Any
     adaptive: Any
@@ -398,6 +410,7 @@ def to_arrays(xp: Any, params: GaitParams, dtype: Any) -> GaitArrays:
         descent_backstep=xp.asarray(params.descent_backstep, dtype=dtype),
         foottip_speed=xp.asarray(params.foottip_speed, dtype=dtype),
         direction=xp.asarray(params.direction, dtype=dtype),
+        yaw_rate=xp.asarray(params.yaw_rate, dtype=dtype),
         threshold_ticks=xp.asarray(params.resolved_threshold_ticks, dtype=dtype),
         threshold_table=xp.asarray(spec.STRIKE_THRESHOLD_TABLES[params.strike_table], dtype=dtype),
         adaptive=xp.asarray(params.adaptive),
@@ -410,10 +423,20 @@ def to_arrays(xp: Any, params: GaitParams, dtype: Any) -> GaitArrays:
     )
 
 
+def _swing_path(xp: Any, stride: Any, lift: Any, depth: Any, back: Any) -> Any:
+    """Nominal swing path [m]: A (lift) + B (stride + backstep) + C (the slanted descent)."""
+    return lift + stride + back + xp.sqrt(back * back + (lift + depth) * (lift + depth))
+
+
 def _support_speed(xp: Any, stride: Any, lift: Any, depth: Any, back: Any, speed: Any) -> Any:
-    """One stride per nominal swing: A (lift) + B (stride + backstep) + C (the slanted descent)."""
-    descent = xp.sqrt(back * back + (lift + depth) * (lift + depth))
-    return stride * speed / (lift + stride + back + descent)
+    """One stride per nominal swing [m/s]."""
+    return stride * speed / _swing_path(xp, stride, lift, depth, back)
+
+
+MAX_HALF_TURN = 0.1
+"""[rad] most a footprint is turned for a touchdown (half a stride's turn): 20 mm along the arc
+at the home stance's 0.2 m radius, half the default training stride. A yaw rate whose half-turn
+per nominal swing is larger turns this much a stride (the gait turns slower than commanded)."""
 
 
 COMMAND_MIN_SPEED = 1e-3
@@ -437,28 +460,31 @@ def follows_table6(params: GaitParams | GaitArrays, table6: bool | None = None) 
     return params.threshold_ticks is None
 
 
-def command_arrays(xp: Any, p: GaitArrays, command_xy: Any, table6: bool) -> GaitArrays:
+def command_arrays(xp: Any, p: GaitArrays, command: Any, table6: bool) -> GaitArrays:
     """The gait ``p`` set to walk at a body velocity command (traceable, branch-free).
 
     The direction of travel becomes the command's, and the foottip speed the one whose nominal
     support speed (:meth:`GaitParams.support_speed`, the relation
     :meth:`GaitParams.for_body_speed` inverts) is the commanded speed; a command below
     :data:`COMMAND_MIN_SPEED` treads in place. The foottip speed is capped where one period's
-    step would reach ``lift_height`` (the gait's validity bound). This is how the ``residual``
-    action mode of :mod:`envs.locomotion` and the robot's runtime derive the gait under a
-    policy from the same command, so both must call it.
+    step would reach ``lift_height`` (the gait's validity bound). A command's yaw rate becomes
+    the gait's ``yaw_rate`` (treading in place, the gait turns on the spot). This is how the
+    ``residual`` action mode of :mod:`envs.locomotion` and the robot's runtime derive the gait
+    under a policy from the same command, so both must call it.
 
     Args:
         xp: array namespace.
         p: base gait parameters (their ``direction`` is kept for treading in place).
-        command_xy: (2,) body velocity command (vx, vy) in R0 [m/s].
+        command: (3,) body velocity command (vx, vy, yaw rate) in R0 [m/s, m/s, rad/s], or
+            (2,) (vx, vy), which keeps ``p.yaw_rate``.
         table6: whether the strike threshold follows ``p.threshold_table`` (Table 6 or the
             runtime loop's, :attr:`GaitParams.strike_table`) at the new foottip speed (a base
             without an explicit ``threshold_ticks``); else ``p.threshold_ticks`` is kept.
     """
     dtype = p.footprints.dtype
-    vx = xp.asarray(command_xy[0], dtype=dtype)
-    vy = xp.asarray(command_xy[1], dtype=dtype)
+    vx = xp.asarray(command[0], dtype=dtype)
+    vy = xp.asarray(command[1], dtype=dtype)
+    yaw_rate = p.yaw_rate if len(command) < 3 else xp.asarray(command[2], dtype=dtype)
     speed = xp.sqrt(vx * vx + vy * vy)
     moving = speed > COMMAND_MIN_SPEED
     depth = xp.where(p.descends, p.descent_depth, 0.0 * p.descent_depth)
@@ -481,6 +507,7 @@ def command_arrays(xp: Any, p: GaitArrays, command_xy: Any, table6: bool) -> Gai
         stride=xp.where(moving, p.stride, 0.0 * p.stride).astype(dtype),
         foottip_speed=foottip.astype(dtype),
         direction=xp.where(moving, xp.arctan2(vy, vx), p.direction).astype(dtype),
+        yaw_rate=xp.asarray(yaw_rate, dtype=dtype),
         threshold_ticks=threshold,
     )
 
@@ -496,6 +523,13 @@ def _ik(xp: Any, feet: Any, o: Any) -> tuple[Any, Any]:
     q, status = _kc.leg_ikt(xp, feet, o, xp.arange(spec.NUM_LEGS))
     ok = (status == int(_kc.IKStatus.OK)) & _kc.leg_reachable(xp, q, cable_safe=True)
     return q, ok
+
+
+def _turned(xp: Any, points: Any, angle: Any) -> Any:
+    """Points (6, 3) turned by ``angle`` [rad] about R0's z axis (counter-clockwise)."""
+    c, s = xp.cos(angle), xp.sin(angle)
+    x, y = points[:, 0], points[:, 1]
+    return xp.stack([c * x - s * y, s * x + c * y, points[:, 2]], axis=-1)
 
 
 def _with_z(xp: Any, xy_from: Any, z: Any) -> Any:
@@ -632,7 +666,9 @@ def step(
         xp, p.stride, p.lift_height, depth, p.descent_backstep, p.foottip_speed
     )
     shift = -(v_support * p.control_period) * d
-    candidate = xp.where(support[:, None], feet + shift, feet)
+    # Turning: the polygon also turns by -yaw_rate * period about R0's z axis.
+    candidate = xp.where(support[:, None], _turned(xp, feet, -p.yaw_rate * p.control_period), feet)
+    candidate = xp.where(support[:, None], candidate + shift, feet)
     # "restore": support legs also return to the nominal plane, at most restore_speed.
     dz_max = p.restore_speed * p.control_period
     dz = xp.clip(z_plane - candidate[:, 2], -dz_max, dz_max)
@@ -652,8 +688,19 @@ def step(
     frac = xp.where(reached, 1.0, step_len / dist)
     feet = xp.where(moving[:, None], feet + vec * frac[:, None], feet)
     feet = xp.where((moving & reached)[:, None], seg_end, feet)  # land exactly on the corner
-    touchdown = p.footprints + (0.5 * p.stride) * d  # (6, 3), on the support plane
-    end_b = _with_z(xp, touchdown + p.descent_backstep * d, seg_end[:, 2])
+    # The touchdown: the footprint turned by half the stride's turn, shifted by half the stride.
+    swing_time = _swing_path(xp, p.stride, p.lift_height, depth, p.descent_backstep) / xp.maximum(
+        p.foottip_speed, _TINY
+    )
+    half_turn = xp.clip(0.5 * p.yaw_rate * swing_time, -MAX_HALF_TURN, MAX_HALF_TURN)
+    turned = _turned(xp, p.footprints, half_turn)
+    touchdown = turned + (0.5 * p.stride) * d  # (6, 3), on the support plane
+    # Segment C's backstep runs against each leg's own travel (d while not turning).
+    travel = turned - _turned(xp, p.footprints, -half_turn) + p.stride * d
+    travel_len = xp.sqrt(xp.sum(travel * travel, axis=-1, keepdims=True))
+    own = (p.yaw_rate != 0.0) & (travel_len > _TINY)
+    d_leg = xp.where(own, travel / xp.where(own, travel_len, 1.0), d)
+    end_b = _with_z(xp, touchdown + p.descent_backstep * d_leg, seg_end[:, 2])
     end_c = _with_z(xp, touchdown, z_plane - depth)
     done = moving & reached
     seg_end = xp.where((done & (seg == RISE))[:, None], end_b, seg_end)

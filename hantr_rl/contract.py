@@ -230,6 +230,10 @@ class Contract:
     action_clip: tuple[float, float] = ACTION_CLIP
     gait: Any = None
     """``residual`` only: the gait under the policy (``hantr_rl.gait_np.GaitParams``)."""
+    gait_turns: bool = False
+    """``residual`` only: whether the gait under the policy turns at the command's yaw rate
+    (``GaitParams.yaw_rate``, through :func:`gait_command`); False, the straight gait, for
+    bundles exported before the gait could turn."""
     bus_schedule: Any = None
     """When the simulator wrote each goal and read each joint (``deploy.schedule.BusSchedule``,
     or its JSON when :func:`parse` got no ``schedule_from_json``); None for bundles exported
@@ -340,7 +344,7 @@ class Contract:
             },
             "command": {"max_speed": self.max_speed, "max_yaw_rate": self.max_yaw_rate},
             "gait_phase": {"frequency": self.gait_frequency},
-            **({} if gait is None else {"gait": gait}),
+            **({} if gait is None else {"gait": gait, "gait_turns": bool(self.gait_turns)}),
             "threshold_model": self.threshold_model,
             "strike_detector": self.strike_detector,
             "policy": dict(self.policy_files),
@@ -408,6 +412,7 @@ def parse(
         gait_frequency=float(_get(_get(data, "gait_phase", ""), "frequency", "gait_phase.")),
         action_clip=tuple(float(c) for c in act.get("clip", ACTION_CLIP)),
         gait=_gait(data, period) if mode == "residual" else None,
+        gait_turns=bool(data.get("gait_turns", False)),
         bus_schedule=_bus_schedule(data, period, schedule_from_json),
         threshold_model=_file_name(data.get("threshold_model"), "threshold_model"),
         strike_detector=_file_name(data.get("strike_detector"), "strike_detector"),
@@ -510,6 +515,16 @@ class ObservationInputs:
     """Torso angular velocity [rad/s] (..., 3), torso frame."""
     gravity: Any = None
     """Unit gravity direction (..., 3), torso frame."""
+
+
+def gait_command(contract: Contract, command: Any) -> Any:
+    """The command the gait under a ``residual`` policy walks at (for ``command_arrays``).
+
+    (vx, vy, yaw rate) when the contract's gait turns (:attr:`Contract.gait_turns`), else
+    (vx, vy): the gait walks straight and turning is the policy's. The simulator and the robot's
+    runtime both call this, so the gait under a policy is the one it was trained with.
+    """
+    return command if contract.gait_turns else command[:2]
 
 
 def advance_phase(xp: Any, contract: Contract, phase: Any) -> Any:

@@ -31,6 +31,7 @@ from hantr_rl._gait_core import (
     DESCEND,
     FREEZE_RULES,
     JOINED,
+    MAX_HALF_TURN,
     MODES,
     RISE,
     SEGMENT_NAMES,
@@ -54,6 +55,7 @@ __all__ = [
     "STRIKE_TABLES",
     "SUPPORT_HEIGHT_RULES",
     "JOINED",
+    "MAX_HALF_TURN",
     "MODES",
     "RISE",
     "SEGMENT_NAMES",
@@ -92,16 +94,16 @@ def stack_params(params: Sequence[GaitParams]) -> GaitArrays:
 
 
 def command_arrays(
-    params: GaitParams | GaitArrays, command_xy: Any, table6: bool | None = None
+    params: GaitParams | GaitArrays, command: Any, table6: bool | None = None
 ) -> GaitArrays:
-    """``params`` set to walk at the body velocity command ``command_xy`` (vx, vy) [m/s].
+    """``params`` set to walk at the body velocity command (vx, vy[, yaw rate]) [m/s, rad/s].
 
     See :func:`hantr_rl._gait_core.command_arrays`. ``table6`` (whether the threshold follows
     Table 6 at the new foottip speed) defaults to ``params.threshold_ticks is None`` for
     :class:`GaitParams`; pass it explicitly for :class:`GaitArrays`.
     """
     table6 = _core.follows_table6(params, table6)
-    return _core.command_arrays(jnp, arrays(params), jnp.asarray(command_xy), table6)
+    return _core.command_arrays(jnp, arrays(params), jnp.asarray(command), table6)
 
 
 def init_state(params: GaitParams | GaitArrays) -> GaitState:

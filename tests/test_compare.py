@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from envs.contract_task import check_contract
 from envs.locomotion import Locomotion, LocomotionConfig
 from experiments import compare
 from hantr_rl import spec
@@ -127,7 +128,7 @@ def test_contract_mismatch_is_refused(tmp_path: Path) -> None:
     task = Locomotion(LocomotionConfig(use_imu=False))
     bundle = compare.LearnedController(_zero_bundle(tmp_path / "bundle", task)).contract
     with pytest.raises(ValueError, match="observation layout"):
-        compare.check_contract(bundle, Locomotion(LocomotionConfig(use_imu=True)))
+        check_contract(bundle, Locomotion(LocomotionConfig(use_imu=True)))
 
 
 BUS_SECONDS = 2.0

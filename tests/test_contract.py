@@ -73,6 +73,18 @@ def test_json_round_trip(residual_task: Locomotion) -> None:
     assert raw.bus_schedule == doc["bus_schedule"] and raw.to_json() == doc
 
 
+def test_gait_turns_round_trip_and_defaults_to_straight() -> None:
+    """A turning gait is said in the contract; a bundle from before the key walks straight."""
+    task = Locomotion(_config(action_mode="residual", gait_turns=True))
+    doc = json.loads(json.dumps(task.contract.to_json()))
+    assert doc["gait_turns"] is True and parse_contract(doc).gait_turns
+    cmd = np.array([0.1, 0.0, 0.3])
+    np.testing.assert_array_equal(sim2real.gait_command(task.contract, cmd), cmd)
+    old = parse_contract({k: v for k, v in doc.items() if k != "gait_turns"})
+    assert not old.gait_turns
+    np.testing.assert_array_equal(sim2real.gait_command(old, cmd), cmd[:2])
+
+
 def test_contract_without_a_version_is_version_1(residual_task: Locomotion) -> None:
     """Bundles written before ``format_version`` existed keep loading, as version 1."""
     doc = residual_task.contract.to_json()

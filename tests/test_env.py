@@ -62,6 +62,38 @@ def test_config_validation():
     cfg = default_config()
     new = override(cfg, {"command.max_speed": 0.2})
     assert new.command.max_speed == 0.2 and cfg.command.max_speed == 0.35  # caller's untouched
+    with pytest.raises(ValueError, match="min_speed"):
+        override(default_config(), {"command.min_speed": 0.3, "command.slow_speed": 0.2})
+    with pytest.raises(ValueError, match="turn_probability"):
+        override(default_config(), {"command.turn_probability": 1.5})
+
+
+COMMAND_DRAWS = 20_000
+"""Commands drawn to check the mixture's fractions."""
+FRACTION_TOL = 0.015
+"""Allowed error of a drawn fraction: about 4 binomial standard deviations at 20,000 draws."""
+
+
+def test_commands_mix_slow_fast_lateral_and_turning(task):
+    """The drawn commands have :class:`CommandConfig`'s fractions, bounds and directions."""
+    c = task.config.command
+    keys = jax.random.split(jax.random.PRNGKey(0), COMMAND_DRAWS)
+    cmd = np.asarray(jax.jit(jax.vmap(task.sample_command))(keys))
+    speed = np.hypot(cmd[:, 0], cmd[:, 1])
+    standing = speed == 0.0
+    walking = speed[~standing]
+    assert abs(standing.mean() - c.zero_probability) < FRACTION_TOL
+    assert walking.min() >= c.min_speed - 1e-6 and walking.max() <= c.max_speed + 1e-6
+    # Below the slow band's top: all slow draws plus the fast draws that land there.
+    fast_below = (c.slow_speed - c.min_speed) / (c.max_speed - c.min_speed)
+    expect = c.slow_probability + (1.0 - c.slow_probability) * fast_below
+    assert abs(np.mean(walking < c.slow_speed) - expect) < FRACTION_TOL
+    turning = cmd[~standing, 2] != 0.0
+    assert abs(turning.mean() - c.turn_probability) < FRACTION_TOL
+    assert np.abs(cmd[:, 2]).max() <= c.max_yaw_rate + 1e-6
+    # Every direction equally: lateral (|vy| > |vx|) half the time.
+    lateral = np.abs(cmd[~standing, 1]) > np.abs(cmd[~standing, 0])
+    assert abs(lateral.mean() - 0.5) < FRACTION_TOL
 
 
 def test_observation_layout_matches_observation(task, mjx_env):

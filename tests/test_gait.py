@@ -14,6 +14,10 @@ Tolerances and floors:
   nominal (segment C's backstep pushes while in contact); 0.6 leaves room for slips and for
   the servo model's calibration, and still fails a gait that walks the wrong way or stalls.
 - ``MAX_DRIFT``: sideways travel as a fraction of the nominal travel.
+- ``TURN_RATE_RTOL``: the torso's yaw rate against the turning gait's ``yaw_rate`` in the
+  simulator, relative. Measured 0.330 rad/s for 0.3 walking and -0.303 for -0.3 treading in
+  place (seed 3, 5 s after a 1 s warm-up); 0.25 fails a gait that does not turn or turns the
+  wrong way.
 - ``MIN_PRECISION``: fraction of detected strikes with the foot truly in contact; with Table 6's
   threshold at 0.5 m/s the simulator gives about 0.99 (measured when this test was written).
 """
@@ -43,6 +47,9 @@ ATOL_GEOM = 1e-9  # [m] open-loop geometry in float64
 MIN_PROGRESS = 0.6
 MAX_DRIFT = 0.35
 MIN_PRECISION = 0.8
+TURN_RATE = 0.3  # [rad/s]
+TURN_RATE_RTOL = 0.25
+TREAD_MAX_TRAVEL = 0.05  # [m] torso travel of the gait turning on the spot over the run
 MIN_DETECTIONS = 10  # per rollout of the strike test, so that the precision means something
 SIM_STEPS = 300  # 6 s at the environment's 50 Hz
 ROUGH_STEPS = 250
@@ -344,6 +351,8 @@ def test_jit_vmap_over_a_batch_of_different_params():
         GaitParams(direction=math.radians(30.0), freeze="level"),
         GaitParams(direction=math.radians(150.0), mode="detection_off", freeze="level"),
         GaitParams(direction=math.radians(270.0), freeze="measured"),
+        GaitParams(direction=math.radians(45.0), yaw_rate=0.4),
+        GaitParams(stride=0.0, yaw_rate=-0.3, freeze="restore"),
     ]
 
     def inject(k, _state):  # a growing error on leg 1 and leg 4: strikes late in each C
@@ -395,6 +404,56 @@ def test_gait_walks_in_any_direction_without_falling(flat_run):
     assert np.all(along[w] > MIN_PROGRESS), along
     assert np.all(side[w] < MAX_DRIFT), side
     assert np.all(r.segment[:, w].max(axis=(0, 2)) == JOINED)
+
+
+def test_turning_support_turns_about_the_torso_axis():
+    """Perfect tracking: the support feet turn by -yaw_rate * period about R0's z each period.
+
+    They also shift by the support speed along -d, and each swing ends on its footprint turned
+    by half the stride's turn and shifted by half the stride.
+    """
+    p = GaitParams(yaw_rate=0.5, direction=math.radians(30.0))
+    out = _perfect_tracking(gait_np.step, gait_np.arrays(p), gait_np.init_state(p), 80)
+
+    def turn(xy: np.ndarray, angle: float) -> np.ndarray:
+        c, s = math.cos(angle), math.sin(angle)
+        return xy @ np.array([[c, -s], [s, c]]).T
+
+    d = np.array([math.cos(p.direction), math.sin(p.direction)])
+    shift = -p.support_speed() * p.control_period * d
+    swing_time = p.stride / p.support_speed()  # one stride per nominal swing
+    half_turn = min(0.5 * p.yaw_rate * swing_time, gait_np.MAX_HALF_TURN)
+    touchdown = turn(p.footprints()[:, :2], half_turn) + 0.5 * p.stride * d
+    moved = landed = 0
+    for (before, _, _), (after, _, info) in zip(out[:-1], out[1:], strict=True):
+        support = (before.segment == SUPPORT) & (after.segment == SUPPORT)
+        if info["support_moved"] and support.any() and not info["stride_switch"]:
+            want = turn(before.feet[support, :2], -p.yaw_rate * p.control_period) + shift
+            np.testing.assert_allclose(after.feet[support, :2], want, atol=ATOL_GEOM)
+            moved += 1
+        lands = (before.segment == DESCEND) & (after.segment == JOINED)
+        np.testing.assert_allclose(after.feet[lands, :2], touchdown[lands], atol=ATOL_GEOM)
+        landed += int(lands.sum())
+    assert moved > 20 and landed >= 6
+
+
+@pytest.fixture(scope="module")
+def turn_run():
+    """The gait turning at TURN_RATE while walking, and at -TURN_RATE on the spot."""
+    env = BatchLocomotion(2, config=_config(), nthread=1, seed=3)
+    params = [GaitParams(yaw_rate=TURN_RATE), GaitParams(stride=0.0, yaw_rate=-TURN_RATE)]
+    return params, gp.rollout(env, params, SIM_STEPS)
+
+
+def test_gait_turns_at_its_yaw_rate(turn_run):
+    params, r = turn_run
+    assert not r.done.any() and not r.fell.any()
+    warm = SIM_STEPS // 6
+    yaw = np.unwrap(np.arctan2(r.heading[:, :, 1], r.heading[:, :, 0]), axis=0)
+    rate = (yaw[-1] - yaw[warm]) / ((SIM_STEPS - 1 - warm) * params[0].control_period)
+    np.testing.assert_allclose(rate, [p.yaw_rate for p in params], rtol=TURN_RATE_RTOL)
+    on_spot = np.linalg.norm(r.torso_pos[-1, 1, :2] - r.torso_pos[warm, 1, :2])
+    assert on_spot < TREAD_MAX_TRAVEL
 
 
 def test_strikes_are_detected_against_true_contacts(flat_run):

@@ -40,6 +40,9 @@ PUSH_SECONDS = 0.2
 PUSH_MIN_SHIFT = 0.03
 """The push must move the torso at least this far sideways within 1 s [m] (measured: 5.5 cm;
 treading in place without it drifts under 1 cm)."""
+TURN_RTOL = 0.3
+"""The steered gait's measured yaw rate against the keys' command, relative (the gait's own
+test measures it within 10 % on randomised robots; here the robot is nominal)."""
 GRID_TOL = 1e-12
 """Key steps stay on their grid [m/s, rad/s]."""
 
@@ -154,6 +157,22 @@ def test_the_gait_walks_where_the_keys_point(session):
     np.testing.assert_allclose(status.command, [0.0, 2 * ps.SPEED_STEP, 0.0], atol=GRID_TOL)
 
 
+def test_the_gait_turns_at_the_keys_yaw_rate(session):
+    session.key(ps.KEY_SPACE)
+    for key in (ps.KEY_UP, ps.KEY_UP, ps.KEY_HOME, ps.KEY_HOME):  # 0.1 m/s, 0.2 rad/s
+        session.key(key)
+    session.key(ps.KEY_BACKSPACE)
+    _walk(session, 0.5)  # the gait settles into its turn
+    quat = session.env.batch.bind("qpos")[0, 3:7]
+    yaw0 = 2.0 * np.arctan2(quat[3], quat[0])  # the robot stays level: yaw from w and z
+    seconds = WALK_SECONDS
+    _, status = _walk(session, seconds)
+    quat = session.env.batch.bind("qpos")[0, 3:7]
+    turned = np.angle(np.exp(1j * (2.0 * np.arctan2(quat[3], quat[0]) - yaw0)))
+    assert status.falls == 0
+    np.testing.assert_allclose(turned / seconds, 2 * ps.YAW_STEP, rtol=TURN_RTOL)
+
+
 def test_the_strike_detector_is_reported_per_leg(session):
     session.reset()
     seen: set[str] = set()
@@ -164,7 +183,7 @@ def test_the_strike_detector_is_reported_per_leg(session):
     assert all(leg.strikes > 0 for leg in status.legs)  # every leg landed and was detected
     assert all(leg.threshold is not None and leg.threshold > 0 for leg in status.legs)
     head, table = session.overlay()
-    assert "tripod" in head[1] and "does not turn" in head[1]
+    assert "tripod" in head[1] and "yaw" in head[1]
     assert table[0].splitlines() == [f"leg {k}" for k in range(spec.NUM_LEGS)]
     assert all(
         f"strikes {leg.strikes}" in row

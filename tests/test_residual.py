@@ -128,6 +128,38 @@ def test_zero_residual_is_the_tripod_gait() -> None:
     np.testing.assert_allclose(res._qpos, ref._qpos, atol=ATOL_QPOS_VS_GAIT, rtol=0)
 
 
+TURN_RATE = 0.3
+"""[rad/s] the yaw command of the turning test."""
+TURN_RTOL = 0.3
+"""The zero-residual robot's yaw rate against the command when its gait turns (the scripted
+gait's own test measures within 10 %)."""
+STRAIGHT_MAX_YAW_RATE = 0.05
+"""[rad/s] the most the straight gait under a zero residual turns at the same command."""
+
+
+@pytest.mark.parametrize("turns", [False, True])
+def test_the_gait_under_the_policy_turns_when_the_task_says(turns: bool) -> None:
+    hold = dataclasses.replace(LocomotionConfig().command, resample_time=100.0)
+    env = BatchLocomotion(2, _config(action_mode="residual", gait_turns=turns, command=hold))
+    env.reset()
+    command = np.tile([0.1, 0.0, TURN_RATE], (2, 1))
+    env.set_command(command)
+    zero = np.zeros((2, env.task.action_size), np.float32)
+    quat = env.batch.bind("qpos")[:, 3:7]
+    yaw = []
+    for _ in range(4 * STEPS):
+        env.step(zero)
+        env.set_command(command)
+        yaw.append(2.0 * np.arctan2(quat[:, 3], quat[:, 0]))  # level torso: yaw from w, z
+    yaw = np.unwrap(np.stack(yaw), axis=0)
+    rate = (yaw[-1] - yaw[STEPS]) / (3 * STEPS * env.task.config.ctrl_dt)
+    assert env.task.contract.gait_turns == turns
+    if turns:
+        np.testing.assert_allclose(rate, TURN_RATE, rtol=TURN_RTOL)
+    else:
+        assert np.all(np.abs(rate) < STRAIGHT_MAX_YAW_RATE)
+
+
 def test_residual_offsets_the_gait_targets() -> None:
     task = Locomotion(_config(action_mode="residual"))
     assert task.action_size == 3 * spec.NUM_LEGS

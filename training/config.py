@@ -132,11 +132,12 @@ def training_task() -> LocomotionConfig:
     The action is a foottip offset over :data:`TRAINING_GAIT`'s targets through the IKT
     (``action_mode="residual"``): chosen over joint-space actions by measurement (docs/training.md,
     "Joint-space or residual actions"). The actor observes only what ``hantr-deploy`` can read on
-    the robot (joint ticks and regulating errors from the bus, the previous action, the command, the
-    clock, the gait's targets): ``deploy/`` has no IMU driver yet, so a policy that
-    observes gyro and gravity could not be run there.
+    the robot: joint ticks and regulating errors from the bus, the IMU's gyro and gravity
+    direction (``hantr-deploy --imu``, the Xsens MTi-30 driver of :mod:`deploy.imu`), the previous
+    action, the command, the clock and the gait's targets. Commands are
+    :class:`envs.locomotion.CommandConfig`'s mixture of slow, fast, lateral and turning walking.
     """
-    return LocomotionConfig(use_imu=False, action_mode="residual", gait=TRAINING_GAIT)
+    return LocomotionConfig(use_imu=True, action_mode="residual", gait=TRAINING_GAIT)
 
 
 @dataclass(frozen=True)
