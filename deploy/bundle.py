@@ -39,6 +39,11 @@ from hantr_rl.contract import CONTRACT_FILE, Contract, ContractError
 
 from .schedule import BusSchedule
 
+PRETRAINED: Final = Path(__file__).resolve().parent / "pretrained" / "default"
+"""The default ``python train.py`` run's bundle, committed in the repository and shipped with the
+package (``hantr-deploy --policy deploy/pretrained/default``): a policy to try on the robot, the
+virtual robot and the benchmark without training first. ``tests/test_pretrained.py`` walks it."""
+
 ACTIVATIONS: Final[dict[str, Callable[[np.ndarray], np.ndarray]]] = {
     "elu": lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, 0.0))),
     "tanh": np.tanh,
