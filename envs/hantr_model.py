@@ -723,10 +723,16 @@ def _perp_unit(v: np.ndarray, axis: np.ndarray) -> np.ndarray:
 
 
 def _quat(rot: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) -> MuJoCo quaternion (w, x, y, z)."""
+    """Rotation matrix (3, 3) -> MuJoCo quaternion (w, x, y, z), with w >= 0.
+
+    ``mju_mat2Quat`` picks the sign from the matrix's largest component; where two tie within
+    rounding (a Tibia's frame: |x| and |z| equal to 1e-7), the last bits of the matrix, which
+    differ between machines, flip the whole quaternion. q and -q are the same rotation, but the
+    generated MJCF text (and its staleness test) would differ: the sign is fixed by w instead.
+    """
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot, dtype=float).ravel())
-    return q
+    return -q if q[0] < 0.0 else q
 
 
 def _local(frame: np.ndarray, point: np.ndarray) -> np.ndarray:

@@ -198,7 +198,8 @@ def test_config_defaults_and_overrides(tmp_path):
     assert cfg.algorithm == "rsl_rl" and cfg.backend == "cpu"
     # python train.py trains TrainConfig(): the YAML restates nothing else.
     assert cfg == TrainConfig()
-    assert cfg.env.action_mode == "residual" and not cfg.env.use_imu and cfg.thresholds.enabled
+    assert cfg.env.action_mode == "residual" and cfg.env.use_imu and cfg.thresholds.enabled
+    assert not cfg.env.gait_turns  # off by measurement (envs.locomotion.LocomotionConfig)
     path = tmp_path / "c.yaml"
     path.write_text("num_envs: 16\nenv:\n  terrain: rough\n")
     cfg = load_config(path, ["env.command.max_speed=0.2", "policy.actor_hidden=[64, 64]"])

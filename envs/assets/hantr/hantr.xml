@@ -16,8 +16,8 @@
       <geom name="torso_geom" quat="1 0 0 0" type="mesh" contype="2" group="1" rgba="0.85 0.85 0.8 1" mass="0.4282" mesh="torso_hexagon"/>
       <geom name="coxa_servo_0" size="0.016 0.025 0.02" pos="0.082 0 0.026" quat="0.5 0.5 0.5 0.5" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.0626"/>
       <geom name="coxa_servo_1" size="0.016 0.025 0.02" pos="0.041 0.0710141 0.026" quat="0.183013 0.183013 0.683013 0.683013" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.0626"/>
-      <geom name="coxa_servo_2" size="0.016 0.025 0.02" pos="-0.041 0.0710141 0.026" quat="-0.183013 -0.183013 0.683013 0.683013" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.0626"/>
-      <geom name="coxa_servo_3" size="0.016 0.025 0.02" pos="-0.082 0 0.026" quat="-0.5 -0.5 0.5 0.5" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.0626"/>
+      <geom name="coxa_servo_2" size="0.016 0.025 0.02" pos="-0.041 0.0710141 0.026" quat="0.183013 0.183013 -0.683013 -0.683013" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.0626"/>
+      <geom name="coxa_servo_3" size="0.016 0.025 0.02" pos="-0.082 0 0.026" quat="0.5 0.5 -0.5 -0.5" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.0626"/>
       <geom name="coxa_servo_4" size="0.016 0.025 0.02" pos="-0.041 -0.0710141 0.026" quat="0.683013 0.683013 -0.183013 -0.183013" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.0626"/>
       <geom name="coxa_servo_5" size="0.016 0.025 0.02" pos="0.041 -0.0710141 0.026" quat="0.683013 0.683013 0.183013 0.183013" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.0626"/>
       <site name="imu" size="0.01"/>
@@ -28,7 +28,7 @@
         <body name="trochanter_0" quat="0.707107 0.707107 0 0">
           <joint name="trochanter_0" range="-1.5708 1.5708" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
           <geom name="trochanter_servo_0" size="0.016 0.025 0.02" pos="0 0.0125 0" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
-          <geom name="femur_servo_0" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="-0.218905 -0.67237 0.218905 0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
+          <geom name="femur_servo_0" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="0.218905 0.67237 -0.218905 -0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
           <body name="femur_0" pos="0 0.0254 -0.0185" quat="0.5 -0.5 -0.5 0.5">
             <joint name="femur_0" range="-1.5708 2.35619" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
             <geom name="femur_clamp_0" size="0.016 0.0408" pos="0.0355105 -0.0200909 0" quat="0.707107 -0.348196 -0.615434 0" type="capsule" contype="0" conaffinity="0" group="2" rgba="0.85 0.85 0.8 1" mass="0.008"/>
@@ -49,7 +49,7 @@
         <body name="trochanter_1" quat="0.707107 0.707107 0 0">
           <joint name="trochanter_1" range="-1.5708 1.5708" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
           <geom name="trochanter_servo_1" size="0.016 0.025 0.02" pos="0 0.0125 0" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
-          <geom name="femur_servo_1" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="-0.218905 -0.67237 0.218905 0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
+          <geom name="femur_servo_1" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="0.218905 0.67237 -0.218905 -0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
           <body name="femur_1" pos="0 0.0254 -0.0185" quat="0.5 -0.5 -0.5 0.5">
             <joint name="femur_1" range="-1.5708 2.35619" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
             <geom name="femur_clamp_1" size="0.016 0.0408" pos="0.0355105 -0.0200909 0" quat="0.707107 -0.348196 -0.615434 0" type="capsule" contype="0" conaffinity="0" group="2" rgba="0.85 0.85 0.8 1" mass="0.008"/>
@@ -64,13 +64,13 @@
           </body>
         </body>
       </body>
-      <body name="coxa_2" pos="-0.051 0.0883346 0.0385" quat="-0.183013 -0.183013 0.683013 0.683013">
+      <body name="coxa_2" pos="-0.051 0.0883346 0.0385" quat="0.183013 0.183013 -0.683013 -0.683013">
         <joint name="coxa_2" range="-2.35619 2.35619" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
         <geom name="coxa_bracket_2" size="0.016" contype="0" conaffinity="0" group="2" rgba="0.85 0.85 0.8 1" mass="0.0125"/>
         <body name="trochanter_2" quat="0.707107 0.707107 0 0">
           <joint name="trochanter_2" range="-1.5708 1.5708" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
           <geom name="trochanter_servo_2" size="0.016 0.025 0.02" pos="0 0.0125 0" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
-          <geom name="femur_servo_2" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="-0.218905 -0.67237 0.218905 0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
+          <geom name="femur_servo_2" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="0.218905 0.67237 -0.218905 -0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
           <body name="femur_2" pos="0 0.0254 -0.0185" quat="0.5 -0.5 -0.5 0.5">
             <joint name="femur_2" range="-1.5708 2.35619" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
             <geom name="femur_clamp_2" size="0.016 0.0408" pos="0.0355105 -0.0200909 0" quat="0.707107 -0.348196 -0.615434 0" type="capsule" contype="0" conaffinity="0" group="2" rgba="0.85 0.85 0.8 1" mass="0.008"/>
@@ -85,13 +85,13 @@
           </body>
         </body>
       </body>
-      <body name="coxa_3" pos="-0.102 0 0.0385" quat="-0.5 -0.5 0.5 0.5">
+      <body name="coxa_3" pos="-0.102 0 0.0385" quat="0.5 0.5 -0.5 -0.5">
         <joint name="coxa_3" range="-2.35619 2.35619" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
         <geom name="coxa_bracket_3" size="0.016" contype="0" conaffinity="0" group="2" rgba="0.85 0.85 0.8 1" mass="0.0125"/>
         <body name="trochanter_3" quat="0.707107 0.707107 0 0">
           <joint name="trochanter_3" range="-1.5708 1.5708" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
           <geom name="trochanter_servo_3" size="0.016 0.025 0.02" pos="0 0.0125 0" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
-          <geom name="femur_servo_3" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="-0.218905 -0.67237 0.218905 0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
+          <geom name="femur_servo_3" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="0.218905 0.67237 -0.218905 -0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
           <body name="femur_3" pos="0 0.0254 -0.0185" quat="0.5 -0.5 -0.5 0.5">
             <joint name="femur_3" range="-1.5708 2.35619" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
             <geom name="femur_clamp_3" size="0.016 0.0408" pos="0.0355105 -0.0200909 0" quat="0.707107 -0.348196 -0.615434 0" type="capsule" contype="0" conaffinity="0" group="2" rgba="0.85 0.85 0.8 1" mass="0.008"/>
@@ -112,7 +112,7 @@
         <body name="trochanter_4" quat="0.707107 0.707107 0 0">
           <joint name="trochanter_4" range="-1.5708 1.5708" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
           <geom name="trochanter_servo_4" size="0.016 0.025 0.02" pos="0 0.0125 0" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
-          <geom name="femur_servo_4" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="-0.218905 -0.67237 0.218905 0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
+          <geom name="femur_servo_4" size="0.016 0.025 0.02" pos="0 0.015296 -0.0111408" quat="0.218905 0.67237 -0.218905 -0.67237" type="box" contype="0" conaffinity="0" group="2" rgba="0.12 0.12 0.12 1" mass="0.05855"/>
           <body name="femur_4" pos="0 0.0254 -0.0185" quat="0.5 -0.5 -0.5 0.5">
             <joint name="femur_4" range="-1.5708 2.35619" armature="0.00096774" damping="0.02" frictionloss="0.05" limited="true"/>
             <geom name="femur_clamp_4" size="0.016 0.0408" pos="0.0355105 -0.0200909 0" quat="0.707107 -0.348196 -0.615434 0" type="capsule" contype="0" conaffinity="0" group="2" rgba="0.85 0.85 0.8 1" mass="0.008"/>
