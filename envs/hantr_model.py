@@ -726,7 +726,7 @@ def _quat(rot: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) -> MuJoCo quaternion (w, x, y, z), with w >= 0.
 
     ``mju_mat2Quat`` picks the sign from the matrix's largest component; where two tie within
-    rounding (a Tibia's frame: |x| and |z| equal to 1e-7), the last bits of the matrix, which
+    rounding (a femur servo's frame: |x| and |z| equal to 1e-7), the last bits of the matrix, which
     differ between machines, flip the whole quaternion. q and -q are the same rotation, but the
     generated MJCF text (and its staleness test) would differ: the sign is fixed by w instead.
     """
