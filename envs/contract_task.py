@@ -57,6 +57,15 @@ def task_config(base: LocomotionConfig, contract: Any) -> LocomotionConfig:
     )
 
 
+def policy_action(bundle: Any, state: np.ndarray) -> np.ndarray:
+    """A bundle's mean action (N, A), float32, for actor observations ``state`` (N, S).
+
+    Clipped as its contract says: how every simulator-side caller evaluates a bundle.
+    """
+    lo, hi = bundle.contract.action_clip
+    return np.clip(bundle.policy(state), lo, hi).astype(np.float32)
+
+
 def check_contract(contract: Any, task: Locomotion) -> None:
     """Raise ``ValueError`` unless ``task`` observes and acts as the bundle's contract says."""
     ours = [(s.name, s.size, float(s.scale)) for s in task.observation_layout()]

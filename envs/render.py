@@ -89,7 +89,7 @@ import numpy as np  # noqa: E402
 from deploy.cli import parse_command  # noqa: E402
 from envs import hantr_model  # noqa: E402
 from envs.batch_env import BatchLocomotion  # noqa: E402
-from envs.contract_task import check_contract, task_config  # noqa: E402
+from envs.contract_task import check_contract, policy_action, task_config  # noqa: E402
 from envs.locomotion import Locomotion, LocomotionConfig, default_config  # noqa: E402
 from hantr_rl import kinematics_np, spec  # noqa: E402
 from hantr_rl.config import override, parse_overrides  # noqa: E402
@@ -204,8 +204,7 @@ class BundlePolicy:
 
     def __call__(self, obs: Mapping[str, np.ndarray], t: float) -> np.ndarray:
         """The (N, A) actions of the bundle's network for the current observations."""
-        lo, hi = self.bundle.contract.action_clip
-        return np.clip(self.bundle.policy(obs["state"]), lo, hi).astype(np.float32)
+        return policy_action(self.bundle, obs["state"])
 
 
 class StandingDemo:

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from envs.batch_env import BatchLocomotion
-from envs.contract_task import check_contract, task_config
+from envs.contract_task import check_contract, policy_action, task_config
 from envs.gait_policy import GaitPolicy, privileged_slices
 from envs.locomotion import CommandConfig, LocomotionConfig
 from experiments import _report
@@ -269,8 +269,7 @@ class LearnedController(Controller):
 
     def act(self, obs: dict[str, np.ndarray]) -> StepOut:
         """The policy's mean action, clipped as the contract says."""
-        lo, hi = self.contract.action_clip
-        return StepOut(np.clip(self.bundle.policy(obs["state"]), lo, hi).astype(np.float32))
+        return StepOut(policy_action(self.bundle, obs["state"]))
 
 
 class ZeroResidualController(LearnedController):

@@ -667,8 +667,8 @@ def step(
     )
     shift = -(v_support * p.control_period) * d
     # Turning: the polygon also turns by -yaw_rate * period about R0's z axis.
-    candidate = xp.where(support[:, None], _turned(xp, feet, -p.yaw_rate * p.control_period), feet)
-    candidate = xp.where(support[:, None], candidate + shift, feet)
+    turned_feet = _turned(xp, feet, -p.yaw_rate * p.control_period)
+    candidate = xp.where(support[:, None], turned_feet + shift, feet)
     # "restore": support legs also return to the nominal plane, at most restore_speed.
     dz_max = p.restore_speed * p.control_period
     dz = xp.clip(z_plane - candidate[:, 2], -dz_max, dz_max)
