@@ -9,9 +9,11 @@ The simulator is stateful, so this backend is a stateful vectorised environment 
 rsl_rl's ``VecEnv`` and the benchmark use): :meth:`BatchLocomotion.reset` and
 :meth:`BatchLocomotion.step` act on all environments at once and reset finished ones
 automatically. Each environment slot keeps its randomised model for the run; servo and read-delay
-draws are made anew at every reset. A physics blow-up (non-finite state, or MuJoCo's own error)
-ends that environment's episode, is counted in :attr:`BatchLocomotion.nan_resets`, and never
-reaches the observations.
+draws are made anew at every reset. On the ``mixed`` terrain each slot keeps one kind of ground
+and moves between its levels by :mod:`envs.curriculum`'s rule, applied as episodes end (the new
+level's model fields written before the next episode starts). A physics blow-up (non-finite
+state, or MuJoCo's own error) ends that environment's episode, is counted in
+:attr:`BatchLocomotion.nan_resets`, and never reaches the observations.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
+from envs import terrain
 from envs.locomotion import Locomotion, LocomotionConfig
 from hantr_rl import contract as sim2real
 
@@ -102,6 +105,19 @@ class BatchLocomotion:
         """Environments reset because their physics blew up, since construction."""
         self.episode_length = task.config.episode_length
         self._randomize_models()
+        self.terrain_kind = np.zeros(num_envs, np.int64)
+        """(N,) each slot's kind of ground, an index into :data:`envs.terrain.KINDS`."""
+        self.terrain_level = np.zeros(num_envs, np.int64)
+        """(N,) each slot's curriculum level (``mixed``; 0 on the other terrains)."""
+        self._last_error = np.full(num_envs, np.nan)  # of each slot's last finished episode
+        if task.mixed is not None:
+            # Kinds and first levels from the seed: a resumed run rebuilds the same slots.
+            rng = np.random.default_rng(seed)
+            curriculum = task.config.curriculum
+            self.terrain_kind = curriculum.assign_kinds(num_envs, rng)
+            self.terrain_level = curriculum.start_levels(num_envs, rng)
+            self._terrain_fields = {k: self.batch.expand(k) for k in task.mixed.fields}
+            self._apply_terrain(np.arange(num_envs))
         self.info: dict[str, Any] = {}
         self.obs: dict[str, np.ndarray] = {}
         self.steps = np.zeros(num_envs, np.int64)
@@ -127,6 +143,56 @@ class BatchLocomotion:
                 live[k][i] = fields[k]
         self.batch.set_const()
 
+    def _apply_terrain(self, ids: np.ndarray) -> None:
+        """Give the slots ``ids`` the ground of their kind and level.
+
+        Only world geoms change, which no constant of ``mj_setConst`` depends on (it reads the
+        bodies' and joints' configuration at ``qpos0``), so no ``set_const`` follows.
+        """
+        mixed = self.task.mixed
+        rows = np.ix_(ids, mixed.geom_ids)
+        for name, live in self._terrain_fields.items():
+            live[rows] = mixed.fields[name][self.terrain_kind[ids], self.terrain_level[ids]]
+
+    def _terrain_params(self) -> np.ndarray:
+        """(N, 3) each slot's ground, :data:`envs.terrain.PARAMS`."""
+        if self.task.mixed is None:
+            return np.broadcast_to(self.task.terrain_params, (self.num_envs, 3))
+        return self.task.mixed.params[self.terrain_kind, self.terrain_level]
+
+    def _advance_curriculum(self, ids: np.ndarray, timed_out: np.ndarray) -> None:
+        """Move the slots ``ids``, whose episodes just ended, by the curriculum's rule."""
+        curriculum = self.task.config.curriculum
+        length = np.maximum(self._episode["length"][ids], 1.0)
+        error = self._episode["speed_error"][ids] / length
+        redraw = np.asarray(
+            jax.random.randint(self._split(1)[0], (len(ids),), 0, curriculum.levels)
+        )
+        self.terrain_level[ids] = curriculum.next_levels(
+            self.terrain_level[ids], timed_out, error, redraw
+        )
+        self._last_error[ids] = error
+        self._apply_terrain(ids)
+
+    def curriculum_stats(self) -> dict[str, float]:
+        """The curriculum per kind of ground (``mixed``; else empty).
+
+        ``<kind>_level``: the mean level of its slots; ``<kind>_speed_error``: the mean over its
+        slots of their last finished episode's mean speed error [m/s] (once one has finished).
+        """
+        if self.task.mixed is None:
+            return {}
+        out = {}
+        for k, kind in enumerate(terrain.KINDS):
+            slots = self.terrain_kind == k
+            if not slots.any():
+                continue
+            out[f"{kind}_level"] = float(np.mean(self.terrain_level[slots]))
+            errors = self._last_error[slots]
+            if np.isfinite(errors).any():
+                out[f"{kind}_speed_error"] = float(np.nanmean(errors))
+        return out
+
     # ------------------------------------------------------------------------------------
     _PHYSICS_STATE = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl")
     """MjData state the checkpoint keeps: everything ``step`` integrates or warm-starts from."""
@@ -147,6 +213,8 @@ class BatchLocomotion:
             "episode": {k: v.copy() for k, v in self._episode.items()},
             "rng": np.asarray(self._rng),
             "nan_resets": self.nan_resets,
+            "terrain_level": self.terrain_level.copy(),
+            "last_error": self._last_error.copy(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -164,6 +232,10 @@ class BatchLocomotion:
         self._episode = {k: np.array(v) for k, v in state["episode"].items()}
         self._rng = jax.numpy.asarray(state["rng"])
         self.nan_resets = int(state["nan_resets"])
+        if self.task.mixed is not None:
+            self.terrain_level[...] = state["terrain_level"]
+            self._last_error[...] = state["last_error"]
+            self._apply_terrain(np.arange(self.num_envs))
 
     def reset(self, keys: jax.Array | None = None) -> dict[str, np.ndarray]:
         """Reset every environment; returns the first observations.
@@ -180,7 +252,7 @@ class BatchLocomotion:
         if ids.size == 0:
             return
         keys = self._split(self.num_envs) if keys is None else keys
-        info, qpos, qvel = self._reset_fn(keys)
+        info, qpos, qvel = self._reset_fn(keys, self._terrain_params())
         info = jax.tree.map(np.asarray, info)
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         self._qpos[ids] = np.asarray(qpos)[ids]
@@ -274,6 +346,8 @@ class BatchLocomotion:
         episode = {k: v.copy() for k, v in self._episode.items()}
         self.obs = obs
         ids = np.flatnonzero(done)
+        if self.task.mixed is not None and ids.size:
+            self._advance_curriculum(ids, truncated[ids])
         self._reset_ids(ids)
         return StepResult(
             obs=self.obs,

@@ -81,7 +81,8 @@ Terrains
     ``rough_seed``, with a flat pad at the origin so that the ``home`` keyframe stands on it.
     ``slope``: a plane inclined by ``slope_angle`` about the world y axis (rising towards +x).
     ``steps``: a plane and a staircase of boxes rising towards +x, starting ``steps_start`` from
-    the origin.
+    the origin. ``mixed``: all of them at every curriculum level, only the floor colliding; a
+    simulation's ground is chosen by its collision bits. :mod:`envs.terrain` builds them all.
 
 Keyframes
     ``home``: ``q = 0``, torso level at the height at which the feet touch the ground (on the
@@ -116,6 +117,21 @@ import mujoco
 import numpy as np
 
 from envs.servo import DEFAULT_SERVO
+from envs.terrain import (
+    FLOOR_GEOM,
+    GROUP_TERRAIN,
+    HFIELD_MAX_SAMPLES,
+    ROBOT_BIT,
+    STEP_GEOM_PREFIX,
+    TERRAIN_BIT,
+    TERRAIN_HFIELD,
+    TERRAINS,
+    add_terrain,
+    floor_only,
+    rough_terrain_heights,
+    slope_quat,
+    step_geom_names,
+)
 from hantr_rl import kinematics_np, poses, spec
 
 __all__ = [
@@ -193,23 +209,11 @@ FOOT_SITE_NAMES: Final = tuple(f"foot_{leg}" for leg in LEGS)
 FOOT_GEOM_NAMES: Final = tuple(f"foot_{leg}_geom" for leg in LEGS)
 TIBIA_TUBE_GEOM_NAMES: Final = tuple(f"tibia_tube_{leg}" for leg in LEGS)
 TOUCH_SENSOR_NAMES: Final = tuple(f"foot_{leg}_touch" for leg in LEGS)
-FLOOR_GEOM: Final = "floor"
-TERRAIN_HFIELD: Final = "terrain"
-"""Name of both the heightfield asset and its geom (``terrain="rough"``)."""
-STEP_GEOM_PREFIX: Final = "step_"
-
-
-def step_geom_names(count: int) -> tuple[str, ...]:
-    """Names of the ``count`` step boxes of ``terrain="steps"``, lowest first."""
-    return tuple(f"{STEP_GEOM_PREFIX}{i}" for i in range(count))
-
-
 KEY_HOME: Final = "home"
 KEY_SIT: Final = "sit"
 STAND_HEIGHT: Final = 0.5
 """Torso height of ``stand=True`` [m]: a stretched leg reaches about 0.31 m, so no foot touches."""
 
-TERRAINS: Final = ("flat", "rough", "slope", "steps")
 PAYLOADS: Final = ("as_built", "autonomous")
 ACTUATORS: Final = ("motor", "position")
 SOLVERS: Final = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
@@ -225,24 +229,15 @@ INTEGRATORS: Final = {
 CONDIMS: Final = (1, 3, 4, 6)
 """Contact dimensionalities MuJoCo and MJX both support."""
 
-GROUP_TERRAIN: Final = 0
 GROUP_VISUAL: Final = 2
 """Geom group of the robot's mass-carrying, non-colliding geoms."""
 GROUP_COLLISION: Final = 1
 """Geom group of the robot's colliding geoms (feet, Tibia tubes, torso)."""
 
-_TERRAIN_BIT: Final = 1  # terrain contype; robots' conaffinity
-_ROBOT_BIT: Final = 2  # robots' contype; terrain conaffinity. Robot-robot pairs never match.
 
 SIT_LIMIT_CLEARANCE: Final = poses.SIT_LIMIT_CLEARANCE
 """Every joint of the ``sit`` pose stays this far inside Table 4's limits [rad]: room for the
 servo's regulating error without pressing on a limit."""
-
-_HFIELD_BASE: Final = 0.05
-"""Thickness of the solid below the heightfield's lowest point [m]; only matters for objects
-falling through, never reached by a standing robot."""
-_HFIELD_MAX_SAMPLES: Final = 2049
-"""Largest heightfield side [samples]; 2049^2 floats is 16 MiB, beyond that MJX slows down."""
 
 # --------------------------------------------------------------------------------------------
 # Where Table 2's parts sit: geom kind -> ((part, pieces per leg), ...)
@@ -318,7 +313,8 @@ class ModelOptions:
             ``"autonomous"`` (with Odroid-XU4 and Li-Poly: ``spec.MASS_AUTONOMOUS``).
         extra_payload_kg: mass added to the torso on top of the preset [kg]; may be negative
             as long as the torso keeps a positive mass.
-        terrain: ``"flat"``, ``"rough"``, ``"slope"`` or ``"steps"``.
+        terrain: ``"flat"``, ``"rough"``, ``"slope"``, ``"steps"`` or ``"mixed"`` (every kind at
+            every level of the ``mixed_*`` tuples; :mod:`envs.terrain`).
         rough_amplitude: peak-to-peak height of the rough terrain [m].
         rough_feature_scale: spacing of the random control points, about the bumps' width [m].
         rough_seed: seed of the rough terrain's numpy generator (same seed, same terrain).
@@ -332,6 +328,11 @@ class ModelOptions:
         step_length: run (depth) of each step [m].
         step_count: number of steps.
         steps_start: distance from the origin to the first step's edge [m].
+        mixed_slope_angles: ``mixed``: the slope of each level [rad] (as ``slope_angle``).
+        mixed_step_heights: ``mixed``: the steps' rise at each level [m].
+        mixed_rough_amplitudes: ``mixed``: the rough ground's peak-to-peak height at each
+            level [m]; level ``l`` uses seed ``rough_seed + l``. The three have one entry per
+            level (:meth:`envs.curriculum.TerrainCurriculum.model_options` gives them).
         actuator: ``"motor"`` (torque, the servo law runs in the environment) or
             ``"position"`` (MuJoCo position actuators).
         position_kp: stiffness of the ``position`` actuators [N m / rad]; default: the
@@ -396,6 +397,9 @@ class ModelOptions:
     step_length: float = 0.3
     step_count: int = 8
     steps_start: float = 0.5
+    mixed_slope_angles: tuple[float, ...] = ()
+    mixed_step_heights: tuple[float, ...] = ()
+    mixed_rough_amplitudes: tuple[float, ...] = ()
     actuator: str = "motor"
     position_kp: float = float(DEFAULT_SERVO.kp)
     position_kv: float = float(DEFAULT_SERVO.back_emf_damping)
@@ -491,12 +495,14 @@ class ModelOptions:
                 f"tibia_tube_length must be below the Tibia length {spec.TIBIA_LENGTH} m, "
                 f"got {self.tibia_tube_length}"
             )
-        if self.terrain == "rough":
-            if self.hfield_nrow > _HFIELD_MAX_SAMPLES:
+        if self.terrain == "mixed":
+            self._check_mixed()
+        if self.terrain in ("rough", "mixed"):
+            if self.hfield_nrow > HFIELD_MAX_SAMPLES:
                 raise ValueError(
                     f"hfield_resolution {self.hfield_resolution} m over terrain_size "
                     f"{self.terrain_size} m gives {self.hfield_nrow} samples a side; at most "
-                    f"{_HFIELD_MAX_SAMPLES} are allowed: coarsen hfield_resolution"
+                    f"{HFIELD_MAX_SAMPLES} are allowed: coarsen hfield_resolution"
                 )
             if self.rough_feature_scale < 2.0 * self.hfield_resolution:
                 raise ValueError(
@@ -510,6 +516,25 @@ class ModelOptions:
                 f"extra_payload_kg = {self.extra_payload_kg} kg leaves the torso with "
                 f"{residual:.4f} kg; it must stay positive"
             )
+
+    def _check_mixed(self) -> None:
+        levels = {
+            name: getattr(self, name)
+            for name in ("mixed_slope_angles", "mixed_step_heights", "mixed_rough_amplitudes")
+        }
+        sizes = {len(v) for v in levels.values()}
+        if sizes == {0} or len(sizes) != 1:
+            raise ValueError(
+                "terrain='mixed' needs mixed_slope_angles, mixed_step_heights and "
+                "mixed_rough_amplitudes with one entry per level each (as "
+                f"envs.curriculum.TerrainCurriculum.model_options() gives), got {levels}"
+            )
+        for name, values in levels.items():
+            for v in values:
+                if name == "mixed_slope_angles":
+                    _number(name, v, low=-math.pi / 2, high=math.pi / 2, open_=True)
+                else:
+                    _number(name, v, low=0.0, low_open=True)
 
     @property
     def total_mass(self) -> float:
@@ -648,62 +673,6 @@ def sit_joint_angles(options: ModelOptions | None = None, /, **overrides: Any) -
     return poses.sit_leg_angles(-opts.resolved_torso_half_height)
 
 
-def rough_terrain_heights(
-    amplitude: float,
-    feature_scale: float,
-    seed: int,
-    half_size: float,
-    resolution: float,
-    pad_radius: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Deterministic smooth value-noise terrain, flat (z = 0) on a pad around the origin.
-
-    Uniform random heights on a coarse grid of spacing ``feature_scale`` (numpy's default
-    generator seeded with ``seed``) are interpolated with a smoothstep (C1) bilinear blend,
-    rescaled to span ``[-amplitude / 2, +amplitude / 2]``, then faded to 0 inside
-    ``pad_radius`` (over one ``feature_scale``).
-
-    Args:
-        amplitude: peak-to-peak height [m].
-        feature_scale: control-point spacing [m].
-        seed: generator seed.
-        half_size: the grid covers ``[-half_size, half_size]`` in x and y [m].
-        resolution: grid spacing [m].
-        pad_radius: radius of the flat pad at the origin [m].
-
-    Returns:
-        ``(x, y, z)``: x (n,), y (n,) sample coordinates [m] and heights ``z[row, col]`` (n, n)
-        [m] with rows along y, as MuJoCo's heightfield data is laid out.
-    """
-    n = int(round(2.0 * half_size / resolution)) + 1
-    x = np.linspace(-half_size, half_size, n)
-    y = x.copy()
-    rng = np.random.default_rng(seed)
-    cells = int(math.ceil(2.0 * half_size / feature_scale)) + 1
-    control = rng.uniform(0.0, 1.0, size=(cells + 1, cells + 1))
-
-    def _cell(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u = (v + half_size) / feature_scale
-        i = np.clip(np.floor(u).astype(int), 0, cells - 1)
-        t = u - i
-        return i, t * t * (3.0 - 2.0 * t)  # smoothstep: C1 across cell borders
-
-    iy, ty = _cell(y)
-    ix, tx = _cell(x)
-    c00 = control[np.ix_(iy, ix)]
-    c01 = control[np.ix_(iy, ix + 1)]
-    c10 = control[np.ix_(iy + 1, ix)]
-    c11 = control[np.ix_(iy + 1, ix + 1)]
-    tx, ty = tx[None, :], ty[:, None]
-    noise = (c00 * (1 - tx) + c01 * tx) * (1 - ty) + (c10 * (1 - tx) + c11 * tx) * ty
-    span = np.ptp(noise)
-    z = (noise - noise.min()) / span - 0.5 if span > 0 else np.zeros_like(noise)
-    z = z * amplitude
-    radius = np.hypot(x[None, :], y[:, None])
-    fade = np.clip((radius - pad_radius) / feature_scale, 0.0, 1.0)
-    return x, y, z * fade * fade * (3.0 - 2.0 * fade)
-
-
 # --------------------------------------------------------------------------------------------
 # Geometry helpers (numpy, R0 at q = 0)
 # --------------------------------------------------------------------------------------------
@@ -773,7 +742,7 @@ def make_mj_spec(options: ModelOptions | None = None, /, **overrides: Any) -> mu
     s.compiler.autolimits = True
     _set_simulation_options(s, opts)
     _add_visuals(s)
-    _add_terrain(s, opts)
+    add_terrain(s, opts)
 
     height = STAND_HEIGHT if opts.stand else home_torso_height()
     torso = s.worldbody.add_body(name=TORSO_BODY, pos=[0.0, 0.0, height])
@@ -798,8 +767,16 @@ def make_mj_spec(options: ModelOptions | None = None, /, **overrides: Any) -> mu
 
 
 def make_mj_model(options: ModelOptions | None = None, /, **overrides: Any) -> mujoco.MjModel:
-    """Compile HAntR's :class:`mujoco.MjModel`; arguments as for :func:`make_mj_spec`."""
-    return make_mj_spec(options, **overrides).compile()
+    """Compile HAntR's :class:`mujoco.MjModel`; arguments as for :func:`make_mj_spec`.
+
+    On the ``mixed`` terrain only the floor collides in the compiled model (the spec has every
+    terrain colliding: :func:`envs.terrain.floor_only`).
+    """
+    opts = _resolve(options, overrides)
+    model = make_mj_spec(opts).compile()
+    if opts.terrain == "mixed":
+        floor_only(model, opts)
+    return model
 
 
 def _set_simulation_options(s: mujoco.MjSpec, opts: ModelOptions) -> None:
@@ -827,71 +804,8 @@ def _add_visuals(s: mujoco.MjSpec) -> None:
     s.worldbody.add_light(name="sun", pos=[0.0, 0.0, 3.0], dir=[0.0, 0.0, -1.0], castshadow=True)
 
 
-def _terrain_geom_kwargs(opts: ModelOptions) -> dict[str, Any]:
-    return {
-        "contype": _TERRAIN_BIT,
-        "conaffinity": _ROBOT_BIT,
-        "friction": list(opts.terrain_friction),
-        "group": GROUP_TERRAIN,
-    }
-
-
-def _add_terrain(s: mujoco.MjSpec, opts: ModelOptions) -> None:
-    kw = _terrain_geom_kwargs(opts)
-    plane = {"type": mujoco.mjtGeom.mjGEOM_PLANE, "size": [0.0, 0.0, 0.05], "material": "grid"}
-    if opts.terrain == "flat":
-        s.worldbody.add_geom(name=FLOOR_GEOM, **plane, **kw)
-    elif opts.terrain == "slope":
-        s.worldbody.add_geom(name=FLOOR_GEOM, quat=_slope_quat(opts), **plane, **kw)
-    elif opts.terrain == "steps":
-        s.worldbody.add_geom(name=FLOOR_GEOM, **plane, **kw)
-        for i, name in enumerate(step_geom_names(opts.step_count)):
-            top = (i + 1) * opts.step_height
-            x0 = opts.steps_start + i * opts.step_length
-            s.worldbody.add_geom(
-                name=name,
-                type=mujoco.mjtGeom.mjGEOM_BOX,
-                pos=[x0 + opts.step_length / 2.0, 0.0, top / 2.0],
-                size=[opts.step_length / 2.0, opts.terrain_size, top / 2.0],
-                rgba=[0.45, 0.42, 0.38, 1.0],
-                **kw,
-            )
-    else:  # rough
-        _, _, z = rough_terrain_heights(
-            opts.rough_amplitude,
-            opts.rough_feature_scale,
-            opts.rough_seed,
-            opts.terrain_size,
-            opts.hfield_resolution,
-            opts.spawn_pad_radius,
-        )
-        low, span = float(z.min()), float(np.ptp(z))
-        elevation = (z - low) / span if span > 0 else np.zeros_like(z)
-        s.add_hfield(
-            name=TERRAIN_HFIELD,
-            size=[opts.terrain_size, opts.terrain_size, max(span, 1e-6), _HFIELD_BASE],
-            nrow=z.shape[0],
-            ncol=z.shape[1],
-            userdata=elevation.ravel().tolist(),
-        )
-        s.worldbody.add_geom(
-            name=TERRAIN_HFIELD,
-            type=mujoco.mjtGeom.mjGEOM_HFIELD,
-            hfieldname=TERRAIN_HFIELD,
-            pos=[0.0, 0.0, low],
-            material="grid",
-            **kw,
-        )
-
-
-def _slope_quat(opts: ModelOptions) -> np.ndarray:
-    """Orientation of the slope plane: a rotation by ``-slope_angle`` about world y."""
-    half = -opts.slope_angle / 2.0
-    return np.array([math.cos(half), 0.0, math.sin(half), 0.0])
-
-
 def _robot_collision_kwargs() -> dict[str, Any]:
-    return {"contype": _ROBOT_BIT, "conaffinity": _TERRAIN_BIT, "group": GROUP_COLLISION}
+    return {"contype": ROBOT_BIT, "conaffinity": TERRAIN_BIT, "group": GROUP_COLLISION}
 
 
 _NO_COLLISION: Final = {"contype": 0, "conaffinity": 0, "group": GROUP_VISUAL}
@@ -1099,7 +1013,7 @@ def _add_sensors(s: mujoco.MjSpec) -> None:
 def _add_keyframes(s: mujoco.MjSpec, opts: ModelOptions) -> None:
     """``home`` and (when reachable) ``sit``, on the slope tilted with it."""
     if opts.terrain == "slope":
-        quat = _slope_quat(opts)
+        quat = slope_quat(opts.slope_angle)
         rot = np.zeros(9)
         mujoco.mju_quat2Mat(rot, quat)
         normal = rot.reshape(3, 3)[:, 2]

@@ -39,7 +39,8 @@ import mujoco
 import numpy as np
 
 from deploy import schedule as bus
-from envs import hantr_model
+from envs import hantr_model, terrain
+from envs.curriculum import TerrainCurriculum
 from envs.servo import DEFAULT_SERVO, ServoCalibration, ServoParams, read_calibration, servo_torque
 from hantr_rl import _gait_core, gait, kinematics, spec
 from hantr_rl import contract as sim2real
@@ -62,6 +63,13 @@ class RewardScales:
     orientation: float = -5.0
     height: float = -50.0
     torques: float = -0.02
+    action: float = -0.1
+    """The action's size, ``sum(action^2)`` [per unit action squared]: how far the goals are
+    from the home pose (``joint``), from the home feet (``foottip``), from the gait's targets
+    (``residual``); for ``joint_absolute`` (scripted, never trained) the goal angles. By
+    measurement (2026-12-23, docs/training.md): with -0.1 the residual policy tracks best on
+    flat and rough ground in the benchmark and never falls; without it, it tracked worse than
+    its own gait alone."""
     action_rate: float = -0.01
     """legged_gym's weight. With -0.5 (and termination -20) an exploring policy's per-step
     penalties (about -0.25) outweighed a fall (-0.4 once): PPO learned to fall at once (mean
@@ -239,7 +247,12 @@ class LocomotionConfig:
     command: CommandConfig = field(default_factory=CommandConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
-    terrain: Literal["flat", "rough", "slope", "steps"] = "flat"
+    terrain: Literal["flat", "rough", "slope", "steps", "mixed"] = "flat"
+    """The ground (:mod:`envs.terrain`); ``mixed``: every kind at every level of
+    ``curriculum``, one kind per environment slot, the level following the curriculum's rule
+    (the CPU backend only)."""
+    curriculum: TerrainCurriculum = field(default_factory=TerrainCurriculum)
+    """Levels and rule of the ``mixed`` terrain (unused on the others)."""
     rough_amplitude: float = 0.04
     """Peak-to-peak height of the rough terrain [m]."""
     rough_seed: int = 0
@@ -307,6 +320,24 @@ class LocomotionConfig:
         return bus.named(self.bus_schedule, self.ctrl_dt)
 
 
+def _terrain_params(opts: hantr_model.ModelOptions) -> np.ndarray:
+    """(3,) :data:`envs.terrain.PARAMS` of a single-kind terrain (zeros for flat and mixed)."""
+    values = {
+        "slope": (opts.slope_angle, 0.0, 0.0),
+        "steps": (0.0, opts.step_height, 0.0),
+        "rough": (0.0, 0.0, opts.rough_amplitude),
+    }
+    return np.array(values.get(opts.terrain, (0.0, 0.0, 0.0)))
+
+
+def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Hamilton product ``a b`` of quaternions (w, x, y, z): rotation ``b``, then ``a``."""
+    w1, v1, w2, v2 = a[0], a[1:], b[0], b[1:]
+    return jnp.concatenate(
+        [jnp.array([w1 * w2 - jnp.dot(v1, v2)]), w1 * v2 + w2 * v1 + jnp.cross(v1, v2)]
+    )
+
+
 def centred(span: tuple[float, float], centre: float, floor: float) -> tuple[float, float]:
     """``span`` moved to centre on ``centre``, its width kept, not below ``floor``."""
     half = 0.5 * (span[1] - span[0])
@@ -322,6 +353,11 @@ def default_config() -> LocomotionConfig:
 # --------------------------------------------------------------------------------------------
 # The task
 # --------------------------------------------------------------------------------------------
+
+
+def _conj(q: jax.Array) -> jax.Array:
+    """Conjugate of a unit quaternion (w, x, y, z): the inverse rotation."""
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0])
 
 
 def _quat_rotate_inv(q: jax.Array, v: jax.Array) -> jax.Array:
@@ -366,8 +402,21 @@ class Locomotion:
             options.update(
                 joint_frictionloss=cal.joint_frictionloss, joint_damping=cal.joint_damping
             )
+        if cfg.terrain == "mixed":
+            options.update(cfg.curriculum.model_options())
         options.update(model_options)
-        self.mj_model: mujoco.MjModel = hantr_model.make_mj_model(**options)
+        self.model_options = hantr_model.ModelOptions(**options)
+        """The options the model was compiled from."""
+        self.mj_model: mujoco.MjModel = hantr_model.make_mj_model(self.model_options)
+        self.mixed: terrain.MixedTerrain | None = (
+            terrain.MixedTerrain.of(self.mj_model, self.model_options)
+            if cfg.terrain == "mixed"
+            else None
+        )
+        """``mixed``: which geoms collide on each kind and level."""
+        self.terrain_params = _terrain_params(self.model_options)
+        """(3,) the ground's :data:`envs.terrain.PARAMS` (the floor's zeros for ``mixed``,
+        whose backend gives each episode its slot's)."""
         self.idx = hantr_model.model_indices(self.mj_model)
         m, idx = self.mj_model, self.idx
         key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, hantr_model.KEY_HOME)
@@ -455,6 +504,7 @@ class Locomotion:
             ObsSegment(
                 "randomization", 4, 1.0, "friction, mass scale, payload [kg], read delay [10 ms]"
             ),
+            ObsSegment("terrain", 3, 1.0, "slope [rad], step rise [10 cm], rough height [10 cm]"),
         )
 
     # ---------------------------------------------------------------- randomisation
@@ -535,13 +585,22 @@ class Locomotion:
         return out
 
     # ---------------------------------------------------------------- episode start
-    def reset(self, rng: jax.Array) -> tuple[dict[str, Any], jax.Array, jax.Array]:
+    def reset(
+        self, rng: jax.Array, terrain_params: jax.Array | None = None
+    ) -> tuple[dict[str, Any], jax.Array, jax.Array]:
         """Start an episode (pure): ``(info, qpos, qvel)``.
 
         ``info`` holds the task state (command, phase, previous action, goals, latency, servo
-        randomisation, the RNG); the backend puts ``qpos`` and ``qvel`` into the simulator.
+        randomisation, the ground, the RNG); the backend puts ``qpos`` and ``qvel`` into the
+        simulator.
+
+        Args:
+            rng: the episode's key.
+            terrain_params: (3,) the ground's :data:`envs.terrain.PARAMS`; ``None``: this
+                task's (:attr:`terrain_params`). On a slope the robot starts tilted with it.
         """
         cfg = self.config
+        ground = jnp.asarray(self.terrain_params if terrain_params is None else terrain_params)
         k_cmd, k_q, k_yaw, k_rand, k_next = jax.random.split(rng, 5)
         qpos = jnp.asarray(self.home_qpos)
         adr = jnp.asarray(self.idx.qpos_adr)
@@ -550,18 +609,25 @@ class Locomotion:
         )
         q = jnp.clip(q, self.goal_lo, self.goal_hi)
         qpos = qpos.at[adr].set(q)
-        # Put the lowest foot of the perturbed pose init_clearance above the ground: no foot
-        # starts inside the terrain, and none starts exactly at contact distance zero, where
-        # collision codes (C MuJoCo, MJX) may disagree on whether the contact exists.
-        feet_z = kinematics.body_dkt(q)[:, 2]
-        fq0 = self.idx.free_qpos_adr
-        lift = jnp.max(self.home_feet[:, 2] - feet_z) + cfg.init_clearance
-        qpos = qpos.at[fq0 + 2].add(lift)
+        # Heading about the ground's normal, then the ground's tilt (a rotation by -angle about
+        # world y, as envs.terrain.slope_quat): the robot stands on the slope, not level in it.
         yaw = jax.random.uniform(k_yaw, (), minval=-cfg.init_yaw, maxval=cfg.init_yaw)
+        half_tilt = -0.5 * ground[0]
+        tilt = jnp.array([jnp.cos(half_tilt), 0.0, jnp.sin(half_tilt), 0.0])
+        heading = jnp.array([jnp.cos(0.5 * yaw), 0.0, 0.0, jnp.sin(0.5 * yaw)])
+        quat = _quat_mul(tilt, heading)
+        # Torso above the origin, where every ground passes through z = 0, so high that the
+        # lowest sole of the perturbed pose is init_clearance from the plane along its normal:
+        # no foot starts inside the terrain, and none exactly at contact distance zero, where
+        # collision codes (C MuJoCo, MJX) may disagree on whether the contact exists. The torso
+        # frame is R0, so the feet there are the kinematics' and each sole is a radius below E.
+        normal = _quat_rotate_inv(_conj(tilt), jnp.array([0.0, 0.0, 1.0]))
+        feet = jax.vmap(lambda f: _quat_rotate_inv(_conj(quat), f))(kinematics.body_dkt(q))
+        lowest = jnp.min(feet @ normal)
         fq = self.idx.free_qpos_adr
-        qpos = qpos.at[fq + 3 : fq + 7].set(
-            jnp.array([jnp.cos(0.5 * yaw), 0.0, 0.0, jnp.sin(0.5 * yaw)])
-        )
+        z = (spec.FOOTTIP_RADIUS + cfg.init_clearance - lowest) / normal[2]
+        qpos = qpos.at[fq : fq + 3].set(jnp.array([0.0, 0.0, 1.0]) * z)
+        qpos = qpos.at[fq + 3 : fq + 7].set(quat)
         qvel = jnp.zeros(self.mj_model.nv)
         sample = self.sample_randomization(k_rand)
         read_position = jnp.asarray(self.sim_timing.read_position)
@@ -584,6 +650,7 @@ class Locomotion:
             "randomization": sample,
             "feet_prev": jnp.zeros((spec.NUM_LEGS, 3)),
             "torque_sq": jnp.zeros(()),
+            "terrain": ground,
         }
         if self.residual:
             info["gait"] = gait.init_state(self.gait_base)
@@ -747,6 +814,7 @@ class Locomotion:
                         rnd["read_delay"] * 100.0,
                     ]
                 ),
+                info["terrain"] * jnp.array([1.0, 10.0, 10.0]),
             ]
         )
 
@@ -767,6 +835,7 @@ class Locomotion:
             "orientation": jnp.sum(jnp.square(gravity[:2])),
             "height": jnp.square(height - self.nominal_height),
             "torques": phys["torque_sq"],
+            "action": jnp.sum(jnp.square(action)),
             "action_rate": jnp.sum(jnp.square(action - info["last_action"])),
             "joint_limits": jnp.sum(jnp.maximum(jnp.abs(q - ref) - half, 0.0)),
             "feet_slip": jnp.where(

@@ -40,6 +40,12 @@ class MjxLocomotion(Env):
         **model_options: Any,
     ) -> None:
         self.task = task if task is not None else Locomotion(config, **model_options)
+        if self.task.mixed is not None:
+            raise ValueError(
+                "terrain='mixed' (the terrain curriculum) runs on the CPU backend: it switches a "
+                "simulation's ground by its collision bits, which MJX fixes when the model is "
+                "put on the device; train with backend=cpu, or give MJX one terrain"
+            )
         self.sys = mjx.put_model(self.task.mj_model)
         idx = self.task.idx
         self._qadr = jnp.asarray(idx.qpos_adr)

@@ -87,7 +87,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from deploy.cli import parse_command  # noqa: E402
-from envs import hantr_model  # noqa: E402
+from envs import hantr_model, terrain  # noqa: E402
 from envs.batch_env import BatchLocomotion  # noqa: E402
 from envs.contract_task import check_contract, policy_action, task_config  # noqa: E402
 from envs.locomotion import Locomotion, LocomotionConfig, default_config  # noqa: E402
@@ -859,7 +859,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         description="Render a rollout of the CPU backend (one environment) to a GIF or MP4.",
     )
     parser.add_argument("--out", default="out/rollout.gif", help="output .gif or .mp4")
-    parser.add_argument("--terrain", default="flat", choices=hantr_model.TERRAINS)
+    parser.add_argument("--terrain", default="flat", choices=terrain.KINDS)
     parser.add_argument("--seconds", type=float, default=6.0, help="rollout length [s]")
     parser.add_argument(
         "--command",

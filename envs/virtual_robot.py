@@ -45,7 +45,7 @@ from deploy import virtual_bus as vb
 from deploy import virtual_imu as vi
 from deploy import xbus
 from deploy.imu import quaternion_to_matrix
-from envs import hantr_model
+from envs import hantr_model, terrain
 from envs.servo import DEFAULT_SERVO, ServoParams, read_calibration, servo_torque
 from hantr_rl import spec
 
@@ -295,7 +295,7 @@ def build_parser() -> Any:
         "Serve a MuJoCo-simulated HAntR (24 AX-12A servos) on a pseudo-terminal; the first line"
         " of stdout is its device path, the torso's final pose goes to stderr as JSON."
     )
-    ap.add_argument("--terrain", choices=hantr_model.TERRAINS, default="flat")
+    ap.add_argument("--terrain", choices=terrain.KINDS, default="flat")
     ap.add_argument("--initial", choices=("sit", "home"), default="sit", help="starting keyframe")
     ap.add_argument("--pose-log", type=Path, default=None, help="CSV of the torso pose over time")
     ap.add_argument(

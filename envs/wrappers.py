@@ -523,7 +523,10 @@ class RslRlVecEnv(VecEnv):
             the episode ended by termination or time limit) and ``extras`` with
             ``"time_outs"`` (N,) float32, 1 where it ended by the time limit alone, and
             ``"log"``: ``"/diagnostics/nan_resets"`` (environments reset because the physics
-            blew up, since the backend was built) and, when an episode ended at this step, the
+            blew up, since the backend was built), on the ``mixed`` terrain
+            ``"/curriculum/<kind>_level"`` and ``"/curriculum/<kind>_speed_error"``
+            (:meth:`envs.batch_env.BatchLocomotion.curriculum_stats`) and, when an
+            episode ended at this step, the
             mean over those episodes of ``"/episode/return"`` (sum of rewards),
             ``"/episode/length"`` [control steps], ``"/episode/time_out"`` (fraction that
             timed out) and ``"/episode/<metric>"`` (per-step mean of every backend metric).
@@ -537,6 +540,8 @@ class RslRlVecEnv(VecEnv):
         clipped = torch.clamp(actions.detach().to("cpu", torch.float32), -1.0, 1.0)
         res = self.env.step(clipped.numpy())
         log: dict[str, float] = {"/diagnostics/nan_resets": float(self.env.nan_resets)}
+        for name, value in self.env.curriculum_stats().items():
+            log[f"/curriculum/{name}"] = value
         ended = res.done > 0
         if ended.any():
             length = res.episode["length"][ended]

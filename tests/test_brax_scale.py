@@ -47,6 +47,7 @@ ITERATIONS = 2
 OVERRIDES = [
     "algorithm=brax",
     "backend=mjx",
+    "env.terrain=flat",
     f"num_envs={NUM_ENVS}",
     f"iterations={ITERATIONS}",
     "env.episode_length=2",  # every environment ends and restarts in every iteration

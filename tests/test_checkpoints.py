@@ -217,7 +217,7 @@ def test_export_of_an_old_brax_run_says_how_to_upgrade(tmp_path, capsys):
 
     run_dir = tmp_path / "run"
     (run_dir / CHECKPOINT_DIR).mkdir(parents=True)
-    brax = ["algorithm=brax", "backend=mjx", "num_envs=8", "brax.batch_size=8"]
+    brax = ["algorithm=brax", "backend=mjx", "env.terrain=flat", "num_envs=8", "brax.batch_size=8"]
     save_config(load_config(None, [*brax, "brax.num_minibatches=2"]), run_dir)
     marker = tmp_path / "ran"
     old = run_dir / CHECKPOINT_DIR / "params_3.pkl"

@@ -10,6 +10,7 @@ import pytest
 
 from envs import hantr_model as hm
 from envs.servo import servo_torque
+from envs.terrain import KINDS
 from hantr_rl import kinematics_np, spec
 
 FOOT_TOL = 1e-6
@@ -219,7 +220,7 @@ def test_slope_home_feet_touch_the_incline() -> None:
     np.testing.assert_allclose(heights, spec.FOOTTIP_RADIUS, atol=1e-9)
 
 
-@pytest.mark.parametrize("terrain", hm.TERRAINS)
+@pytest.mark.parametrize("terrain", KINDS)
 def test_every_terrain_builds_and_mjx_accepts_it(terrain: str) -> None:
     from mujoco import mjx
 

@@ -14,6 +14,7 @@ suite's persistent JAX compilation cache (``conftest.py``), so later runs skip m
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -27,6 +28,7 @@ import torch
 from support import TINY_RSL, jax_subprocess_env
 
 import train as train_cli
+from envs.locomotion import RewardScales
 from hantr_rl.config import ConfigError
 from training.checkpoints import ENV_STATE_TYPES, load_torch, tree_from_torch
 from training.config import TrainConfig, load_config
@@ -36,19 +38,9 @@ from training.rundir import checkpoints, load_run_config
 REPO = Path(__file__).resolve().parents[1]
 
 _ONLY_ACTION_RATE = [
-    f"env.reward.scales.{k}=0"
-    for k in (
-        "tracking_lin_vel",
-        "tracking_ang_vel",
-        "lin_vel_z",
-        "ang_vel_xy",
-        "orientation",
-        "height",
-        "torques",
-        "joint_limits",
-        "feet_slip",
-        "termination",
-    )
+    f"env.reward.scales.{f.name}=0"
+    for f in dataclasses.fields(RewardScales)
+    if f.name != "action_rate"
 ]
 LEARN_OVERRIDES = [
     *_ONLY_ACTION_RATE,
@@ -62,15 +54,21 @@ LEARN_OVERRIDES = [
     "policy.init_noise_std=1.0",
     "env.action_mode=joint",
     "env.use_imu=true",
+    "env.terrain=flat",  # calibrated on flat ground, and the one terrain MJX takes
     "policy.obs_normalization=false",
     "export_bundle=false",
     "thresholds.enabled=false",
     "save_interval=100",
 ]
+RSL_ITERATIONS = 12
+"""Iterations of the rsl_rl learning run. 8 were enough when calibrated (-0.24 -> -0.011); since
+the critic's privileged input grew (2026-12-23) the same 8 iterations wander first (-0.24 to
+-0.53) and the reward climbs after them (-0.006 at 12, measured): the action-rate optimum is
+reached by saturating the clip, a jumpy path, so the check gives it the room."""
 RSL_LEARN = [
     *LEARN_OVERRIDES,
     "num_envs=32",
-    "iterations=8",
+    f"iterations={RSL_ITERATIONS}",
     "rsl_rl.num_steps_per_env=16",
     "rsl_rl.entropy_coef=0.0",
     "rsl_rl.schedule=fixed",
@@ -200,6 +198,7 @@ def test_config_defaults_and_overrides(tmp_path):
     assert cfg == TrainConfig()
     assert cfg.env.action_mode == "residual" and cfg.env.use_imu and cfg.thresholds.enabled
     assert not cfg.env.gait_turns  # off by measurement (envs.locomotion.LocomotionConfig)
+    assert cfg.env.terrain == "flat"  # the curriculum is opt-in, by measurement
     path = tmp_path / "c.yaml"
     path.write_text("num_envs: 16\nenv:\n  terrain: rough\n")
     cfg = load_config(path, ["env.command.max_speed=0.2", "policy.actor_hidden=[64, 64]"])
@@ -219,7 +218,9 @@ def test_config_errors(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"runs on backend=mjx"):
         load_config(None, ["algorithm=brax"])
     with pytest.raises(ConfigError, match="multiple of num_envs"):
-        load_config(None, ["algorithm=brax", "backend=mjx", "num_envs=48"])
+        load_config(None, ["algorithm=brax", "backend=mjx", "num_envs=48", "env.terrain=flat"])
+    with pytest.raises(ConfigError, match="runs on backend=cpu"):
+        load_config(None, ["algorithm=brax", "backend=mjx", "env.terrain=mixed"])
     with pytest.raises(ConfigError, match="joint_absolute"):
         load_config(None, ["env.action_mode=joint_absolute"])
     with pytest.raises(ConfigError, match="even number"):
@@ -242,18 +243,18 @@ def rsl_learning(tmp_path_factory):
 def test_rsl_rl_learns(rsl_learning):
     run_dir, hist = rsl_learning
     rewards = [h["step_reward"] for h in hist]
-    assert len(rewards) == 8
+    assert len(rewards) == RSL_ITERATIONS
     assert np.mean(rewards[-2:]) > rewards[0] + LEARN_MARGIN, rewards
     # The run directory: resolved config, checkpoints, TensorBoard events with the NaN guard.
     assert load_run_config(run_dir) == load_config(None, RSL_LEARN)
-    assert [k for k, _ in checkpoints(run_dir)] == [1, 8]
+    assert [k for k, _ in checkpoints(run_dir)] == [1, RSL_ITERATIONS]
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     ea = EventAccumulator(str(run_dir))
     ea.Reload()
     tags = ea.Tags()["scalars"]
     assert "Diagnostics/nan_resets" in tags and "Diagnostics/nan_resets_total" in tags
-    assert len(ea.Scalars("Diagnostics/nan_resets")) == 8
+    assert len(ea.Scalars("Diagnostics/nan_resets")) == RSL_ITERATIONS
     assert "Train/mean_step_reward" in tags
 
 

@@ -136,6 +136,9 @@ def training_task() -> LocomotionConfig:
     direction (``hantr-deploy --imu``, the Xsens MTi-30 driver of :mod:`deploy.imu`), the previous
     action, the command, the clock and the gait's targets. Commands are
     :class:`envs.locomotion.CommandConfig`'s mixture of slow, fast, lateral and turning walking.
+    The ground is flat: the one run on the terrain curriculum (``env.terrain=mixed``,
+    :mod:`envs.curriculum`) was steadier on the benchmark's steps but less steady and slower on
+    flat and rough ground and the slope (docs/training.md).
     """
     return LocomotionConfig(use_imu=True, action_mode="residual", gait=TRAINING_GAIT)
 
@@ -195,6 +198,11 @@ class TrainConfig:
             raise ValueError(
                 "env.action_mode=joint_absolute is for scripted gaits; train with 'joint' or "
                 "'foottip'"
+            )
+        if self.backend == "mjx" and self.env.terrain == "mixed":
+            raise ValueError(
+                "env.terrain=mixed (the terrain curriculum) runs on backend=cpu; on mjx give "
+                "one terrain, e.g. env.terrain=flat"
             )
         if self.algorithm == "brax":
             b = self.brax

@@ -5,8 +5,9 @@
 Every environment (one per seed) gets the same command, ``--speed`` m/s straight ahead in the
 torso frame and no yaw, for the whole episode (command resampling is switched off, a fall
 restarts the episode with the same command). The task is the run's own, domain randomisation
-included, on ``--terrain`` (default: the run's). The policy is the deterministic one (the
-action mean), exactly as trained (:func:`training.export.training_policy`).
+included, on ``--terrain`` (default: the run's; flat for a run on the terrain curriculum, whose
+``mixed`` ground gives each environment the kind and level of its slot). The policy is the
+deterministic one (the action mean), exactly as trained (:func:`training.export.training_policy`).
 
 Reported per episode, then as a mean with a 95% interval over the seeds
 (:func:`hantr_rl.metrics.summarize`): the mean planar speed error ``|command - velocity|``
@@ -50,7 +51,7 @@ def evaluate(
     env_cfg = dataclasses.replace(
         cfg.env,
         episode_length=steps + 1,
-        terrain=terrain or cfg.env.terrain,
+        terrain=terrain or ("flat" if cfg.env.terrain == "mixed" else cfg.env.terrain),
         command=dataclasses.replace(cfg.env.command, resample_time=2.0 * seconds + 1.0),
     )
     task = Locomotion(env_cfg)
@@ -80,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speed", type=float, default=0.3, help="forward command [m/s]")
     p.add_argument("--seeds", type=int, default=32, help="environments (seeds)")
     p.add_argument("--seconds", type=float, default=20.0, help="episode length [s]")
-    p.add_argument("--terrain", default=None, help="terrain (default: the run's)")
+    p.add_argument(
+        "--terrain", default=None, help="terrain (default: the run's; flat after the curriculum)"
+    )
     p.add_argument(
         "--checkpoint", type=int, default=None, help="completed iterations (default: latest)"
     )

@@ -30,7 +30,13 @@ from rsl_rl.runners import OnPolicyRunner
 from envs.batch_env import BatchLocomotion
 from envs.wrappers import RslRlVecEnv
 from hantr_rl.atomic import atomic_path
-from training.checkpoints import ENV_STATE_TYPES, load_torch, tree_from_torch, tree_to_torch
+from training.checkpoints import (
+    ENV_STATE_TYPES,
+    CheckpointError,
+    load_torch,
+    tree_from_torch,
+    tree_to_torch,
+)
 from training.config import TrainConfig
 from training.progress import Progress, quiet_stdout
 from training.rundir import CHECKPOINT_DIR, latest_checkpoint
@@ -185,9 +191,11 @@ class HantrRunner(OnPolicyRunner):
         would.
 
         Raises:
-            CheckpointError: an earlier version's (pickled) checkpoint, or not a checkpoint.
+            CheckpointError: an earlier version's (pickled) checkpoint, not a checkpoint, or
+                one whose critic observes another privileged state than this task's.
         """
         state = load_torch(path, map_location=map_location)
+        _check_critic_input(path, state, self.env.env.task.observation_size()["privileged_state"])
         if self.alg.load(state, load_cfg, strict):
             self.current_learning_iteration = state["iter"]
         backend: BatchLocomotion = self.env.env
@@ -195,6 +203,18 @@ class HantrRunner(OnPolicyRunner):
         torch.set_rng_state(state["torch_rng"])
         self._nan_before = backend.nan_resets
         return state["infos"]
+
+
+def _check_critic_input(path: str, state: dict[str, Any], size: int) -> None:
+    """Refuse a checkpoint whose critic reads another privileged observation than ``size``."""
+    first = state.get("critic_state_dict", {}).get("mlp.0.weight")
+    if first is not None and first.shape[1] != size:
+        raise CheckpointError(
+            f"{path}: its critic observes {first.shape[1]} privileged values, this version's "
+            f"task {size} (the critic was given the ground's slope, rise and roughness on "
+            "2026-12-23): continue the run with the version that wrote it; its actor is "
+            "unchanged, so export and evaluate it with this one"
+        )
 
 
 def make_env(cfg: TrainConfig) -> RslRlVecEnv:
