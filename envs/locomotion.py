@@ -609,11 +609,10 @@ class Locomotion:
         )
         q = jnp.clip(q, self.goal_lo, self.goal_hi)
         qpos = qpos.at[adr].set(q)
-        # Heading about the ground's normal, then the ground's tilt (a rotation by -angle about
-        # world y, as envs.terrain.slope_quat): the robot stands on the slope, not level in it.
+        # Heading about the ground's normal, then the ground's tilt: the robot stands on the
+        # slope, not level in it.
         yaw = jax.random.uniform(k_yaw, (), minval=-cfg.init_yaw, maxval=cfg.init_yaw)
-        half_tilt = -0.5 * ground[0]
-        tilt = jnp.array([jnp.cos(half_tilt), 0.0, jnp.sin(half_tilt), 0.0])
+        tilt = terrain.slope_quat(ground[0], jnp)
         heading = jnp.array([jnp.cos(0.5 * yaw), 0.0, 0.0, jnp.sin(0.5 * yaw)])
         quat = _quat_mul(tilt, heading)
         # Torso above the origin, where every ground passes through z = 0, so high that the

@@ -79,9 +79,9 @@ PARAMS: Final = ("slope_angle", "step_height", "rough_amplitude")
 inclination [rad], the steps' rise [m] and the rough ground's peak-to-peak height [m]."""
 
 
-def step_geom_names(count: int, prefix: str = STEP_GEOM_PREFIX) -> tuple[str, ...]:
+def step_geom_names(count: int) -> tuple[str, ...]:
     """Names of the ``count`` step boxes of ``terrain="steps"``, lowest first."""
-    return tuple(f"{prefix}{i}" for i in range(count))
+    return tuple(f"{STEP_GEOM_PREFIX}{i}" for i in range(count))
 
 
 def pyramid_geom_names(count: int) -> tuple[str, ...]:
@@ -166,13 +166,14 @@ def rough_terrain_heights(
     return x, y, z * fade * fade * (3.0 - 2.0 * fade)
 
 
-def slope_quat(angle: float) -> np.ndarray:
+def slope_quat(angle: Any, xp: Any = np) -> Any:
     """Orientation (w, x, y, z) of a plane rising by ``angle`` [rad] towards +x.
 
-    A rotation by ``-angle`` about world y.
+    A rotation by ``-angle`` about world y; over ``xp`` (numpy, or jax.numpy for a traced
+    angle: the task's reset stands the robot on the slope with it).
     """
-    half = -angle / 2.0
-    return np.array([math.cos(half), 0.0, math.sin(half), 0.0])
+    half = -0.5 * angle
+    return xp.array([xp.cos(half), 0.0, xp.sin(half), 0.0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -190,10 +191,10 @@ def _collides(on: bool, opts: Any) -> dict[str, Any]:
 
 def floor_only(model: mujoco.MjModel, opts: Any) -> None:
     """Turn the collisions of every ``mixed`` terrain geom but the floor off, in place."""
-    mixed = MixedTerrain.of(model, opts)
-    flat = KINDS.index("flat")
-    for name in ("geom_contype", "geom_conaffinity"):
-        getattr(model, name)[mixed.geom_ids] = mixed.fields[name][flat, 0]
+    names = {n for k in KINDS for n in mixed_geom_names(k, opts.step_count)} - {FLOOR_GEOM}
+    ids = [_geom_id(model, n) for n in sorted(names)]
+    model.geom_contype[ids] = 0
+    model.geom_conaffinity[ids] = 0
 
 
 _PLANE: Final = {"type": mujoco.mjtGeom.mjGEOM_PLANE, "size": [0.0, 0.0, 0.05], "material": "grid"}
@@ -210,7 +211,7 @@ def add_terrain(s: mujoco.MjSpec, opts: Any) -> None:
         return
     s.worldbody.add_geom(name=FLOOR_GEOM, **_PLANE, **kw)  # flat, steps and mixed
     if opts.terrain == "steps":
-        _add_steps(s, opts, STEP_GEOM_PREFIX, opts.step_height, opts.step_length, kw)
+        _add_steps(s, opts, kw)
     elif opts.terrain == "mixed":
         _add_mixed(s, opts)
 
@@ -248,14 +249,11 @@ def _add_mixed(s: mujoco.MjSpec, opts: Any) -> None:
 _STEP_RGBA: Final = [0.45, 0.42, 0.38, 1.0]
 
 
-def _add_steps(
-    s: mujoco.MjSpec, opts: Any, prefix: str, rise: float, last_run: float, kw: dict[str, Any]
-) -> None:
-    names = step_geom_names(opts.step_count, prefix)
-    for i, name in enumerate(names):
-        top = (i + 1) * rise
-        x0 = opts.steps_start + i * opts.step_length
-        run = last_run if i == len(names) - 1 else opts.step_length
+def _add_steps(s: mujoco.MjSpec, opts: Any, kw: dict[str, Any]) -> None:
+    run = opts.step_length
+    for i, name in enumerate(step_geom_names(opts.step_count)):
+        top = (i + 1) * opts.step_height
+        x0 = opts.steps_start + i * run
         s.worldbody.add_geom(
             name=name,
             type=mujoco.mjtGeom.mjGEOM_BOX,
