@@ -519,7 +519,10 @@ def _tripod_mask(xp: Any, swing_tripod: Any) -> Any:
 
 
 def _ik(xp: Any, feet: Any, o: Any) -> tuple[Any, Any]:
-    """IKT of all six legs and whether each solution is usable (OK and cable-safe)."""
+    """IKT of the six legs: goals (..., 6, 4) [rad] and whether each is usable (OK, cable-safe).
+
+    ``feet``: targets in R0 (..., 6, 3) [m]; the usable flags are (..., 6).
+    """
     q, status = _kc.leg_ikt(xp, feet, o, xp.arange(spec.NUM_LEGS))
     ok = (status == int(_kc.IKStatus.OK)) & _kc.leg_reachable(xp, q, cable_safe=True)
     return q, ok
@@ -527,7 +530,11 @@ def _ik(xp: Any, feet: Any, o: Any) -> tuple[Any, Any]:
 
 def _turned(xp: Any, points: Any, angle: Any) -> Any:
     """Points (6, 3) turned by ``angle`` [rad] about R0's z axis (counter-clockwise)."""
-    c, s = xp.cos(angle), xp.sin(angle)
+    return _turned_cs(xp, points, xp.cos(angle), xp.sin(angle))
+
+
+def _turned_cs(xp: Any, points: Any, c: Any, s: Any) -> Any:
+    """Points (6, 3) turned about R0's z axis by the angle of cosine ``c`` and sine ``s``."""
     x, y = points[:, 0], points[:, 1]
     return xp.stack([c * x - s * y, s * x + c * y, points[:, 2]], axis=-1)
 
@@ -535,6 +542,77 @@ def _turned(xp: Any, points: Any, angle: Any) -> Any:
 def _with_z(xp: Any, xy_from: Any, z: Any) -> Any:
     """Points (6, 3) with x, y of ``xy_from`` (6, 3) and height ``z`` (6,)."""
     return xp.stack([xy_from[:, 0], xy_from[:, 1], z], axis=-1)
+
+
+class GaitPlan(NamedTuple):
+    """What a period of the gait needs from its parameters alone (no state): :func:`plan`.
+
+    The same every period while the parameters stay, which on the robot is while the command
+    does; the numpy twin keeps it, so the runtime computes it once a command, not once a period.
+
+    Attributes:
+        d: direction of travel in R0 (3,).
+        z_plane: the nominal support plane's height in R0 [m] (6,).
+        depth: how far C descends below the plane [m] (0 unless ``descends``).
+        c_len: C's nominal length [m].
+        shift: the support's translation a period in R0 [m] (3,).
+        turn_cos, turn_sin: of the support's turn a period (``-yaw_rate * control_period``).
+        dz_max: ``restore``'s largest height change a period [m].
+        step_len: a swinging leg's step a period [m].
+        end_b: B's end in R0 [m] (6, 3); its height is the state's (the leg's rise).
+        end_c: C's end in R0 [m] (6, 3).
+    """
+
+    d: Any
+    z_plane: Any
+    depth: Any
+    c_len: Any
+    shift: Any
+    turn_cos: Any
+    turn_sin: Any
+    dz_max: Any
+    step_len: Any
+    end_b: Any
+    end_c: Any
+
+
+def plan(xp: Any, p: GaitArrays) -> GaitPlan:
+    """The parameter-only part of :func:`step` (pure); see :class:`GaitPlan`."""
+    d = xp.stack([xp.cos(p.direction), xp.sin(p.direction), xp.zeros_like(p.direction)])
+    z_plane = p.footprints[:, 2]
+    depth = xp.where(p.descends, p.descent_depth, 0.0 * p.descent_depth)
+    c_len = xp.sqrt(
+        p.descent_backstep * p.descent_backstep + (p.lift_height + depth) * (p.lift_height + depth)
+    )
+    v_support = _support_speed(
+        xp, p.stride, p.lift_height, depth, p.descent_backstep, p.foottip_speed
+    )
+    turn = -p.yaw_rate * p.control_period
+    # The touchdown: the footprint turned by half the stride's turn, shifted by half the stride.
+    swing_time = _swing_path(xp, p.stride, p.lift_height, depth, p.descent_backstep) / xp.maximum(
+        p.foottip_speed, _TINY
+    )
+    half_turn = xp.clip(0.5 * p.yaw_rate * swing_time, -MAX_HALF_TURN, MAX_HALF_TURN)
+    turned = _turned(xp, p.footprints, half_turn)
+    touchdown = turned + (0.5 * p.stride) * d  # (6, 3), on the support plane
+    # Segment C's backstep runs against each leg's own travel (d while not turning).
+    travel = turned - _turned(xp, p.footprints, -half_turn) + p.stride * d
+    travel_len = xp.sqrt(xp.sum(travel * travel, axis=-1, keepdims=True))
+    own = (p.yaw_rate != 0.0) & (travel_len > _TINY)
+    d_leg = xp.where(own, travel / xp.where(own, travel_len, 1.0), d)
+    return GaitPlan(
+        d=d,
+        z_plane=z_plane,
+        depth=depth,
+        c_len=c_len,
+        shift=-(v_support * p.control_period) * d,
+        turn_cos=xp.cos(turn),
+        turn_sin=xp.sin(turn),
+        dz_max=p.restore_speed * p.control_period,
+        step_len=p.foottip_speed * p.control_period,
+        end_b=touchdown + p.descent_backstep * d_leg,
+        end_c=_with_z(xp, touchdown, z_plane - depth),
+    )
 
 
 def init_state(xp: Any, p: GaitArrays) -> GaitState:
@@ -590,6 +668,7 @@ def step(
     goal_ticks: Any,
     threshold_ticks: Any = None,
     detected: Any = None,
+    walk: GaitPlan | None = None,
 ) -> tuple[GaitState, Any, dict[str, Any]]:
     """One control period of the gait (pure, branch-free).
 
@@ -604,6 +683,7 @@ def step(
         detected: optional per-leg strike decisions (6,) bool of a learned detector
             (:mod:`hantr_rl.strike_detector`); given, they replace the threshold test (still only
             in segment C, and only in ``adaptive`` mode).
+        walk: :func:`plan` of ``p``, if the caller keeps it; ``None`` makes it here.
 
     Returns:
         ``(state, q_goal, info)``: the new state, joint goals for the next period [rad] (24,),
@@ -620,9 +700,8 @@ def step(
     seg = s.segment
     feet = s.feet
     seg_end = s.seg_end
-    d = xp.stack([xp.cos(p.direction), xp.sin(p.direction), xp.zeros_like(p.direction)])
-    z_plane = p.footprints[:, 2]  # (6,) the nominal support plane, R0
-    depth = xp.where(p.descends, p.descent_depth, 0.0 * p.descent_depth)
+    w = plan(xp, p) if walk is None else walk
+    z_plane = w.z_plane  # (6,) the nominal support plane, R0
 
     # 1. Strike detection from positional error only, in segment C.
     present = xp.asarray(present_ticks, dtype=dtype)
@@ -634,11 +713,8 @@ def step(
     over = (error > threshold) if detected is None else xp.asarray(detected, dtype=bool)
     strike = p.adaptive & in_descent & over
     # Fraction of segment C done, against its nominal length (0 outside C).
-    c_len = xp.sqrt(
-        p.descent_backstep * p.descent_backstep + (p.lift_height + depth) * (p.lift_height + depth)
-    )
     left = xp.sqrt(xp.sum((seg_end - feet) * (seg_end - feet), axis=-1) + _TINY * _TINY)
-    descent_phase = xp.where(in_descent, xp.clip(1.0 - left / c_len, 0.0, 1.0), 0.0)
+    descent_phase = xp.where(in_descent, xp.clip(1.0 - left / w.c_len, 0.0, 1.0), 0.0)
     target_height = feet[:, 2] - z_plane  # the target above the nominal support plane
     q_present = ((present - spec.AX12_CENTER_TICK) * spec.AX12_RAD_PER_TICK).reshape(
         spec.NUM_LEGS, spec.JOINTS_PER_LEG
@@ -662,54 +738,44 @@ def step(
 
     # 3. Support polygon: translate against d, unless a support leg would leave its workspace.
     support = (seg == SUPPORT) | (seg == JOINED)
-    v_support = _support_speed(
-        xp, p.stride, p.lift_height, depth, p.descent_backstep, p.foottip_speed
-    )
-    shift = -(v_support * p.control_period) * d
     # Turning: the polygon also turns by -yaw_rate * period about R0's z axis.
-    turned_feet = _turned(xp, feet, -p.yaw_rate * p.control_period)
-    candidate = xp.where(support[:, None], turned_feet + shift, feet)
+    turned_feet = _turned_cs(xp, feet, w.turn_cos, w.turn_sin)
+    candidate = xp.where(support[:, None], turned_feet + w.shift, feet)
     # "restore": support legs also return to the nominal plane, at most restore_speed.
-    dz_max = p.restore_speed * p.control_period
-    dz = xp.clip(z_plane - candidate[:, 2], -dz_max, dz_max)
+    dz = xp.clip(z_plane - candidate[:, 2], -w.dz_max, w.dz_max)
     restoring = support & (p.freeze == FREEZE_RESTORE)
     candidate = _with_z(xp, candidate, candidate[:, 2] + xp.where(restoring, dz, 0.0 * dz))
-    _, ok_c = _ik(xp, candidate, p.foot_orientation)
-    moved = xp.all(xp.where(support, ok_c, True))
-    feet = xp.where(moved, candidate, feet)
 
-    # 4. Swinging legs walk their segment's straight line at foottip_speed.
-    moving = (seg == RISE) | (seg == TRAVEL) | (seg == DESCEND)
-    step_len = p.foottip_speed * p.control_period
+    # 4. Swinging legs walk their segment's straight line at foottip_speed. They are exactly
+    # the legs outside the support, so step 3's choice does not change where they go.
+    moving = ~support
+    step_len = w.step_len
     vec = seg_end - feet
     dist2 = xp.sum(vec * vec, axis=-1)
     dist = xp.sqrt(xp.where(dist2 > _TINY * _TINY, dist2, 1.0))
     reached = ~(dist2 > _TINY * _TINY) | (dist <= step_len + _REACH_TOL)
     frac = xp.where(reached, 1.0, step_len / dist)
-    feet = xp.where(moving[:, None], feet + vec * frac[:, None], feet)
-    feet = xp.where((moving & reached)[:, None], seg_end, feet)  # land exactly on the corner
-    # The touchdown: the footprint turned by half the stride's turn, shifted by half the stride.
-    swing_time = _swing_path(xp, p.stride, p.lift_height, depth, p.descent_backstep) / xp.maximum(
-        p.foottip_speed, _TINY
-    )
-    half_turn = xp.clip(0.5 * p.yaw_rate * swing_time, -MAX_HALF_TURN, MAX_HALF_TURN)
-    turned = _turned(xp, p.footprints, half_turn)
-    touchdown = turned + (0.5 * p.stride) * d  # (6, 3), on the support plane
-    # Segment C's backstep runs against each leg's own travel (d while not turning).
-    travel = turned - _turned(xp, p.footprints, -half_turn) + p.stride * d
-    travel_len = xp.sqrt(xp.sum(travel * travel, axis=-1, keepdims=True))
-    own = (p.yaw_rate != 0.0) & (travel_len > _TINY)
-    d_leg = xp.where(own, travel / xp.where(own, travel_len, 1.0), d)
-    end_b = _with_z(xp, touchdown + p.descent_backstep * d_leg, seg_end[:, 2])
-    end_c = _with_z(xp, touchdown, z_plane - depth)
+    swung = xp.where(moving[:, None], feet + vec * frac[:, None], feet)
+    swung = xp.where((moving & reached)[:, None], seg_end, swung)  # land exactly on the corner
+    # B and C end where the plan says (the touchdown point), B at the height A rose to.
+    end_b = _with_z(xp, w.end_b, seg_end[:, 2])
+    end_c = w.end_c
     done = moving & reached
     seg_end = xp.where((done & (seg == RISE))[:, None], end_b, seg_end)
     seg_end = xp.where((done & (seg == TRAVEL))[:, None], end_c, seg_end)
     nxt = xp.where(seg == RISE, TRAVEL, xp.where(seg == TRAVEL, DESCEND, JOINED))
     seg = xp.where(done, nxt, seg).astype(xp.int32)
 
-    # 5. Joint goals; a leg without a valid solution keeps its previous goal.
-    q, ok = _ik(xp, feet, p.foot_orientation)
+    # 5. Joint goals, with the support moved (first row) or held (second) in one IKT call:
+    # the support's step is taken only if every support leg solves, and one call of twice the
+    # legs costs numpy on the robot little more than one of six (its cost is per operation).
+    moved_feet = xp.where(support[:, None], candidate, swung)
+    q_both, ok_both = _ik(xp, xp.stack([moved_feet, swung]), p.foot_orientation)
+    moved = xp.all(xp.where(support, ok_both[0], True))
+    feet = xp.where(moved, moved_feet, swung)
+    q = xp.where(moved, q_both[0], q_both[1])
+    ok = xp.where(moved, ok_both[0], ok_both[1])
+    # A leg without a valid solution keeps its previous goal.
     prev = s.q_goal.reshape(spec.NUM_LEGS, spec.JOINTS_PER_LEG)
     q_goal = xp.where(ok[:, None], q, prev).reshape(spec.NUM_JOINTS).astype(dtype)
 

@@ -32,6 +32,7 @@ from hantr_rl._gait_core import (
     TRAVEL,
     GaitArrays,
     GaitParams,
+    GaitPlan,
     GaitState,
     follows_table6,
     strike_threshold,
@@ -54,6 +55,7 @@ __all__ = [
     "TRAVEL",
     "GaitArrays",
     "GaitParams",
+    "GaitPlan",
     "GaitState",
     "arrays",
     "command_arrays",
@@ -124,8 +126,21 @@ def step(
     for name, a in (("present_ticks", present), ("goal_ticks", goal)):
         if a.shape != (_core.spec.NUM_JOINTS,):
             raise ValueError(f"{name} must have shape (24,), got {a.shape}")
+    p = arrays(params)
     with np.errstate(all="ignore"):
-        return _core.step(np, arrays(params), state, present, goal, threshold_ticks, detected)
+        return _core.step(np, p, state, present, goal, threshold_ticks, detected, _plan(p))
+
+
+_last_plan: list[Any] = [None, None]
+"""The last parameters :func:`step` ran and their :func:`hantr_rl._gait_core.plan`: a runtime
+walks one command (one :class:`GaitArrays`) for many periods, and the plan was a sixth of a
+period's work in numpy. Kept by identity, with the arrays, so it cannot outlive them."""
+
+
+def _plan(p: GaitArrays) -> GaitPlan:
+    if _last_plan[0] is not p:
+        _last_plan[:] = [p, _core.plan(np, p)]
+    return _last_plan[1]
 
 
 def target_heights(params: GaitParams | GaitArrays, state: GaitState) -> Any:

@@ -303,6 +303,25 @@ def test_per_leg_threshold_override_in_both_twins():
         np.testing.assert_array_equal(np.asarray(i_j["strike"]), i_n["strike"])
 
 
+def test_numpy_twin_keeps_each_parameter_sets_plan():
+    """Two gaits stepped in turn walk exactly as each does alone (numpy's kept plan).
+
+    Two robots in one process, or a command changing every period.
+    """
+    a = gait_np.arrays(GaitParams(direction=0.3, yaw_rate=0.3))
+    b = gait_np.command_arrays(GaitParams(), np.array([0.1, -0.2, 0.0]))
+    alone = {}
+    for name, p in (("a", a), ("b", b)):
+        alone[name] = _perfect_tracking(gait_np.step, p, gait_np.init_state(p), 40)
+    s = {"a": gait_np.init_state(a), "b": gait_np.init_state(b)}
+    goal = {k: spec.rad_to_ticks(np.asarray(v.q_goal)).astype(float) for k, v in s.items()}
+    for k in range(40):
+        for name, p in (("a", a), ("b", b)):
+            s[name], q, _ = gait_np.step(p, s[name], goal[name], goal[name].copy())
+            np.testing.assert_array_equal(q, alone[name][k][1], err_msg=f"{name} period {k}")
+            goal[name] = spec.rad_to_ticks(q).astype(float)
+
+
 def test_leg_errors_read_femur_first_and_average_absolute_ticks():
     present = np.full(24, 512.0)
     goal = present.copy()
