@@ -8,9 +8,10 @@ A bundle is a directory written by :mod:`training.export`:
   servo ID order), "default_pose", "joint_lower", "joint_upper" (24 [rad]), "observation":
   {"size", "segments": [{"name", "size", "scale", "description"}]}, "action": {"mode", "size",
   "scale", "clip"}, "command": {"max_speed" [m/s], "max_yaw_rate" [rad/s]}, "gait_phase":
-  {"frequency" [Hz]}, "gait" (``residual`` only), "threshold_model", "policy": {"onnx",
-  "numpy"}}``). The bus schedule is when the simulator wrote each goal and read each joint
-  (:meth:`deploy.schedule.BusSchedule.to_json`); ``hantr-deploy`` runs the same one;
+  {"frequency" [Hz]}, "gait" (``residual`` only), "threshold_model", "strike_detector",
+  "servo_calibration", "policy": {"onnx", "numpy"}}``). The bus schedule is when the simulator
+  wrote each goal and read each joint (:meth:`deploy.schedule.BusSchedule.to_json`);
+  ``hantr-deploy`` runs the same one;
 * ``policy.npz``: the actor MLP with the observation normalisation folded in: ``obs_mean``,
   ``obs_std``, ``W0, b0, W1, b1, ...`` (``W`` shaped (in, out)) and ``activation`` ("elu",
   "tanh" or "relu"); the last layer is linear and gives the action mean;
@@ -200,6 +201,12 @@ class Bundle:
         name = self.contract.strike_detector
         return None if name is None else self.path / name
 
+    @property
+    def calibration_file(self) -> Path | None:
+        """The servo calibration the policy was trained on, if the run had one."""
+        name = self.contract.servo_calibration
+        return None if name is None else self.path / name
+
 
 def load_bundle(path: str | Path, *, backend: str = "auto") -> Bundle:
     """Read and validate a bundle directory.
@@ -242,6 +249,7 @@ def load_bundle(path: str | Path, *, backend: str = "auto") -> Bundle:
     for what, name in (
         ("threshold model", contract.threshold_model),
         ("strike detector", contract.strike_detector),
+        ("servo calibration", contract.servo_calibration),
     ):
         if name and not (root / name).is_file():
             raise BundleError(

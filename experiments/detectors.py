@@ -1,6 +1,7 @@
 """Learned foot-strike detectors against Table 6, on held-out robots, terrains and servos.
 
     python -m experiments.detectors [--out detectors.json] [--detector-out strike_detector.npz]
+        [--servo-params servo.json]
 
 Fits the detectors of :mod:`training.detectors` on tripod-gait rollouts with
 detection off (:func:`training.strikes.rollouts`, randomised robots of seed 0, flat
@@ -12,6 +13,11 @@ with the fixed tables and the Jacobian-scaled threshold (:mod:`hantr_rl.threshol
   of +x, the first step 15 cm ahead);
 - shifted servos on flat ground: compliance slope 16 and 64, 10 V and 12.6 V supplies, 5 ms
   more read latency.
+
+With ``--servo-params``, every robot is randomised about a fitted servo (issue 16's loop)
+instead of the datasheet's. The compliance shifts then scale the fitted slope; the supply and
+latency shifts are left out, as a calibration centres those ranges on its own fit
+(:attr:`envs.locomotion.LocomotionConfig.servo_params`), which an absolute shift cannot override.
 
 Events follow :func:`hantr_rl.metrics.strike_events` (touchdown, detection delay, false strike
 per descent). Prints one table per cell and writes the rows as JSON.
@@ -64,6 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--detector-out", type=Path, help="also save the chosen detector here")
     ap.add_argument("--directions", type=int, default=4, help="directions per speed and cell")
     ap.add_argument("--seconds", type=float, default=4.0, help="length of each rollout [s]")
+    ap.add_argument(
+        "--servo-params",
+        help="a servo calibration (python -m training.sysid's JSON): every robot, trained on and"
+        " held out, is randomised about it instead of the datasheet's servo",
+    )
     args = ap.parse_args(argv)
     steps = int(round(args.seconds / 0.02))
     t0 = time.monotonic()
@@ -72,7 +83,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def run(seed: int, **kw: Any) -> detectors.DetectorData:
         opts = kw.pop("terrain_options")
-        r, v, d = strikes.rollouts(opts, SPEEDS, args.directions, steps, seed, **kw)
+        r, v, d = strikes.rollouts(
+            opts, SPEEDS, args.directions, steps, seed, servo_params=args.servo_params, **kw
+        )
         print(f"  rollouts done at {time.monotonic() - t0:.0f} s", flush=True)
         if seed == 0:
             sets[f"train{len(sets)}"] = (strikes.dataset_of(r, v), v, d)
@@ -92,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     cells = {t: run(1, terrain_options=strikes.TERRAIN_OPTIONS[t]) for t in TRAIN_TERRAINS}
     cells["steps"] = run(1, **dict(STEPS_CELL))
     for name, rnd in SHIFTS.items():
+        if args.servo_params is not None and "servo_gain_scale" not in rnd:
+            print(f"  {name}: left out (the calibration centres this range on its fit)")
+            continue
         cells[name] = run(1, terrain_options={}, randomization=rnd)
     candidates: dict[str, Any] = {
         "table6": "thesis",

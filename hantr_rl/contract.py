@@ -243,6 +243,9 @@ class Contract:
     strike_detector: str | None = None
     """File name of the learned strike detector in the bundle
     (:class:`hantr_rl.strike_detector.StrikeDetector`), or None."""
+    servo_calibration: str | None = None
+    """File name in the bundle of the servo calibration the policy was trained on (``python -m
+    training.sysid``'s JSON, the run's ``env.servo_params``), or None: the datasheet's servo."""
     policy_files: Mapping[str, str] = field(default_factory=dict)
     versions: Mapping[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
@@ -347,6 +350,7 @@ class Contract:
             **({} if gait is None else {"gait": gait, "gait_turns": bool(self.gait_turns)}),
             "threshold_model": self.threshold_model,
             "strike_detector": self.strike_detector,
+            "servo_calibration": self.servo_calibration,
             "policy": dict(self.policy_files),
         }
 
@@ -416,6 +420,7 @@ def parse(
         bus_schedule=_bus_schedule(data, period, schedule_from_json),
         threshold_model=_file_name(data.get("threshold_model"), "threshold_model"),
         strike_detector=_file_name(data.get("strike_detector"), "strike_detector"),
+        servo_calibration=_file_name(data.get("servo_calibration"), "servo_calibration"),
         policy_files=dict(_get(data, "policy", "")),
         versions=dict(data.get("versions", {})),
         format_version=int(version),

@@ -9,11 +9,19 @@ hold non-trivial statistics that the export must fold in.
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 
 from envs.locomotion import Locomotion
+from envs.servo import (
+    CALIBRATION_FORMAT,
+    CALIBRATION_VERSION,
+    ServoCalibration,
+    ServoParams,
+    read_calibration,
+)
 from hantr_rl import spec
 from training import export
 from training.config import load_config
@@ -36,10 +44,25 @@ TINY = [
 ]
 
 
+CALIBRATION = ServoCalibration(servo=ServoParams(compliance_slope=40.0), joint_damping=0.03)
+"""The tiny run trains on a fitted servo (``env.servo_params``), as after ``training.sysid``."""
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("export") / "run"
-    cfg = load_config(None, TINY)
+    root = tmp_path_factory.mktemp("export")
+    servo = root / "servo.json"
+    servo.write_text(
+        json.dumps(
+            {
+                "format": CALIBRATION_FORMAT,
+                "format_version": CALIBRATION_VERSION,
+                "calibration": CALIBRATION.to_json(),
+            }
+        )
+    )
+    cfg = load_config(None, [*TINY, f"env.servo_params={servo}"])
+    run_dir = root / "run"
     train(cfg, run_dir, progress=False)  # export_bundle=True: writes run_dir/bundle
     return run_dir, cfg
 
@@ -70,6 +93,7 @@ def test_bundle_files_and_contract(run):
             export.ONNX_FILE,
             export.THRESHOLD_FILE,
             export.DETECTOR_FILE,
+            export.CALIBRATION_FILE,
         ]
     )
     doc = json.loads((bundle / export.CONTRACT_FILE).read_text())
@@ -173,3 +197,36 @@ def test_run_fits_thresholds_into_the_bundle(run):
     from deploy.controllers import TripodGaitController
 
     TripodGaitController(threshold_model=model)
+
+
+def test_a_calibrated_run_fits_its_strikes_on_and_ships_its_calibration(run, tmp_path):
+    """The strike data and the bundle follow the run's ``env.servo_params`` (issue 16)."""
+    from deploy.bundle import BundleError, load_bundle
+    from hantr_rl.config import ConfigError
+    from training import strikes
+
+    run_dir, cfg = run
+    report = json.loads((run_dir / strikes.REPORT_FILE).read_text())
+    assert report["servo_params"] == cfg.env.servo_params
+    # The strike data's robots are randomised about the calibration, as the policy's were.
+    data_cfg = strikes.rollout_config({}, None, cfg.env.servo_params)
+    assert data_cfg.calibration == CALIBRATION
+    assert Locomotion(data_cfg).servo_base.compliance_slope == 40.0
+    bundle = load_bundle(run_dir / "bundle", backend="numpy")
+    assert bundle.contract.servo_calibration == export.CALIBRATION_FILE
+    assert read_calibration(bundle.calibration_file) == CALIBRATION
+    # A bundle without its calibration file is refused, saying what is missing.
+    broken = tmp_path / "b"
+    export.export_run(run_dir, broken)
+    (broken / export.CALIBRATION_FILE).unlink()
+    with pytest.raises(BundleError, match="servo calibration"):
+        load_bundle(broken, backend="numpy")
+    # Exporting a run whose calibration file is gone says so, and writes no bundle.
+    moved = tmp_path / "run"
+    shutil.copytree(run_dir, moved, ignore=shutil.ignore_patterns("bundle"))
+    config = moved / "config.yaml"
+    config.write_text(config.read_text().replace(cfg.env.servo_params, str(tmp_path / "gone")))
+    with pytest.raises(ConfigError, match="no such servo calibration"):
+        export.export_run(moved, tmp_path / "none")
+    assert export.main([str(moved), "--out", str(tmp_path / "none")]) == 2
+    assert not (tmp_path / "none").exists()

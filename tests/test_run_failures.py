@@ -111,7 +111,7 @@ def test_ctrl_c_in_the_threshold_fit_then_finish(failed_run, capsys, monkeypatch
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    def fitted(cfg, run_dir, seed, ctrl_dt):
+    def fitted(cfg, run_dir, seed, ctrl_dt, servo_params=None):
         calls.append("thresholds")
         (Path(run_dir) / strikes.THRESHOLD_FILE).write_bytes(b"model")
         (Path(run_dir) / strikes.REPORT_FILE).write_text('{"held_out": []}')

@@ -58,6 +58,8 @@ NUMPY_FILE = "policy.npz"
 ONNX_FILE = "policy.onnx"
 THRESHOLD_FILE = "threshold_model.npz"
 """The run's learned strike thresholds (:mod:`training.strikes`), copied as is."""
+CALIBRATION_FILE = "servo_calibration.json"
+"""The run's servo calibration (``env.servo_params``) in its bundle, copied as is."""
 DETECTOR_FILE = strike_detector.DETECTOR_FILE
 """The run's learned strike detector (:mod:`training.detectors`), copied as is."""
 ONNX_OPSET = 18
@@ -350,6 +352,10 @@ def export_run(run_dir: str | Path, out: str | Path | None = None, overwrite: bo
             if (run_dir / name).is_file():  # fitted by train.py after the policy
                 shutil.copyfile(run_dir / name, tmp / name)
                 doc[key] = name
+        if cfg.env.servo_params is not None:  # what the policy was trained on goes with it
+            # (the run's config read it already: a file that has gone stops training_policy)
+            shutil.copyfile(cfg.env.servo_params, tmp / CALIBRATION_FILE)
+            doc["servo_calibration"] = CALIBRATION_FILE
         (tmp / CONTRACT_FILE).write_text(json.dumps(doc, indent=2) + "\n")
         if out.exists():
             old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old."))
@@ -371,11 +377,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=None, help="bundle directory (default RUN_DIR/bundle)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing bundle")
     args = parser.parse_args(argv)
+    from hantr_rl.config import ConfigError
     from training.checkpoints import CheckpointError
 
     try:
         out = export_run(args.run_dir, args.out, overwrite=args.overwrite)
-    except (FileNotFoundError, FileExistsError, CheckpointError) as e:
+    except (FileNotFoundError, FileExistsError, CheckpointError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"bundle written to {out}")

@@ -168,7 +168,9 @@ def _run_step(
 
             brax_ppo.train(cfg, run_dir, resume=resume, progress=progress, callback=on_iteration)
     elif step == "thresholds":
-        path = strikes.fit_for_run(cfg.thresholds, run_dir, cfg.seed, cfg.env.ctrl_dt)
+        path = strikes.fit_for_run(
+            cfg.thresholds, run_dir, cfg.seed, cfg.env.ctrl_dt, servo_params=cfg.env.servo_params
+        )
         if progress:
             report = json.loads((run_dir / strikes.REPORT_FILE).read_text())
             print(f"strike thresholds fitted ({path}); held-out, learned (Table 6):")

@@ -117,6 +117,7 @@ def rollouts(
     randomization: Mapping[str, Any] | None = None,
     model_options: Mapping[str, Any] | None = None,
     direction_span: float = 2.0 * math.pi,
+    servo_params: str | None = None,
 ) -> tuple[Any, np.ndarray, np.ndarray]:
     """Gait rollouts with detection off, and each environment's foottip speed and direction.
 
@@ -135,12 +136,12 @@ def rollouts(
         model_options: :class:`envs.hantr_model.ModelOptions` overrides (e.g. ``steps_start``).
         direction_span: the directions are spread evenly over this angle [rad], centred on +x
             of the torso when less than a turn (with ``init_yaw=0``: up the steps).
+        servo_params: a servo calibration (``python -m training.sysid``'s JSON) the robots are
+            randomised about (:attr:`envs.locomotion.LocomotionConfig.servo_params`); ``None``,
+            the datasheet's servo.
     """
-    import dataclasses as dc
-
     from envs import gait_policy
     from envs.batch_env import BatchLocomotion
-    from envs.locomotion import LocomotionConfig
 
     base = gait if gait is not None else GaitParams()
     speed = np.repeat(np.asarray(speeds, float), directions)
@@ -149,9 +150,7 @@ def rollouts(
     else:
         angles = (np.arange(directions) + 0.5) / directions * direction_span - direction_span / 2
     direction = np.tile(angles, len(speeds))
-    cfg = LocomotionConfig(action_mode="joint_absolute", **terrain_options)
-    if randomization:
-        cfg = dc.replace(cfg, randomization=dc.replace(cfg.randomization, **randomization))
+    cfg = rollout_config(terrain_options, randomization, servo_params)
     env = BatchLocomotion(len(speed), cfg, seed=seed, **(model_options or {}))
     params = [
         dataclasses.replace(
@@ -164,6 +163,29 @@ def rollouts(
         for a, v in zip(direction, speed, strict=True)
     ]
     return gait_policy.rollout(env, params, steps, oracle_delay=oracle_delay), speed, direction
+
+
+def rollout_config(
+    terrain_options: Mapping[str, Any],
+    randomization: Mapping[str, Any] | None = None,
+    servo_params: str | None = None,
+) -> Any:
+    """The :class:`envs.locomotion.LocomotionConfig` of :func:`rollouts`' environments.
+
+    The gait drives the joints (``joint_absolute``) on the terrain of ``terrain_options``, the
+    robots randomised by the default :class:`envs.locomotion.RandomizationConfig` with
+    ``randomization``'s overrides, about the servo of ``servo_params`` (a calibration file) or
+    the datasheet's.
+    """
+    from envs.locomotion import LocomotionConfig
+
+    cfg = LocomotionConfig(
+        action_mode="joint_absolute", servo_params=servo_params, **terrain_options
+    )
+    if randomization:
+        rnd = dataclasses.replace(cfg.randomization, **randomization)
+        cfg = dataclasses.replace(cfg, randomization=rnd)
+    return cfg
 
 
 def collect(
@@ -258,8 +280,18 @@ def fit_and_score(
     return model, rows
 
 
-def fit_for_run(cfg: StrikeFitConfig, run_dir: str | Path, seed: int, ctrl_dt: float) -> Path:
+def fit_for_run(
+    cfg: StrikeFitConfig,
+    run_dir: str | Path,
+    seed: int,
+    ctrl_dt: float,
+    servo_params: str | None = None,
+) -> Path:
     """Fit a run's thresholds: writes ``threshold_model.npz`` and ``thresholds.json``.
+
+    ``servo_params``: the run's servo calibration (``env.servo_params``), so that the
+    thresholds and the detector are fitted on the servos the policy was trained on; the report
+    names it.
 
     Returns:
         The path of the model file.
@@ -277,6 +309,7 @@ def fit_for_run(cfg: StrikeFitConfig, run_dir: str | Path, seed: int, ctrl_dt: f
             seed,
             gait=cfg.gait,
             oracle_delay=cfg.oracle_delay,
+            servo_params=servo_params,
         )
         for t in cfg.terrains
     }
@@ -288,6 +321,7 @@ def fit_for_run(cfg: StrikeFitConfig, run_dir: str | Path, seed: int, ctrl_dt: f
         "features": list(th.FEATURE_NAMES),
         "weights": [float(w) for w in model.weights],
         "min_ticks": float(model.min_ticks),
+        "servo_params": servo_params,
         "held_out": rows,
     }
     if cfg.detector:
