@@ -28,7 +28,7 @@ import numpy as np
 from envs.batch_env import BatchLocomotion
 from envs.locomotion import Locomotion
 from hantr_rl import contract as sim2real
-from hantr_rl import gait, gait_np, spec, thresholds
+from hantr_rl import gait, gait_np, metrics, spec, thresholds
 from hantr_rl.contract import layout_slices
 from hantr_rl.gait import GaitParams, GaitState
 from hantr_rl.strike_detector import DetectorRunner
@@ -236,12 +236,6 @@ class GaitRollout:
         return np.einsum("ni,ni->n", disp, self.heading[0])
 
 
-def _yaw(quat: np.ndarray) -> np.ndarray:
-    """Yaw [rad] of unit quaternions (..., 4) (w, x, y, z)."""
-    w, x, y, z = np.moveaxis(quat, -1, 0)
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def _heading(yaw: np.ndarray, direction: np.ndarray) -> np.ndarray:
     a = yaw + direction
     return np.stack([np.cos(a), np.sin(a)], axis=-1)
@@ -263,7 +257,7 @@ def _record(
     present, goal = policy.decode_ticks(np.asarray(obs["state"], np.float64), np)
     return {
         "torso_pos": qpos[..., fq : fq + 3],
-        "torso_yaw": _yaw(qpos[..., fq + 3 : fq + 7]),
+        "torso_yaw": metrics.heading(qpos[..., fq + 3 : fq + 7]),
         "height": seg("height")[..., 0],
         "contact": seg("contact") > 0.5,
         "feet": seg("feet").reshape(priv.shape[:-1] + (spec.NUM_LEGS, 3)),

@@ -6,8 +6,8 @@
 
 opens ``mujoco.viewer`` on one environment of the benchmark's CPU backend
 (:class:`envs.batch_env.BatchLocomotion`), driven by the benchmark's own controllers through the
-same contract (:mod:`experiments.compare`: :class:`~experiments.compare.GaitController`,
-:class:`~experiments.compare.LearnedController`), and runs it in real time. Keys set the
+same contract (:mod:`envs.batch_controllers`: :class:`~envs.batch_controllers.GaitController`,
+:class:`~envs.batch_controllers.LearnedController`), and runs it in real time. Keys set the
 velocity command (vx, vy in the torso frame, yaw rate):
 
     Up / Down       vx +- 0.05 m/s            Home / End    yaw rate +- 0.1 rad/s
@@ -52,9 +52,9 @@ import mujoco
 import numpy as np
 
 from deploy.cli import parse_command
+from envs.batch_controllers import GAIT_MODES, TERRAINS, Controller, LearnedController
 from envs.locomotion import LocomotionConfig
 from envs.play_session import DEFAULT_COMMAND, Marker, PlaySession, SteeredGait
-from experiments.compare import GAIT_MODES, TERRAINS, Controller, LearnedController
 from hantr_rl.config import override, parse_overrides
 
 __all__ = [

@@ -8,7 +8,7 @@ reports what the strike detector does per leg (:class:`PlayStatus`) and writes t
 the viewer's ``MjData``; it needs no display, so it runs, and is tested, headless.
 :mod:`envs.play` puts it in ``mujoco.viewer``.
 
-:class:`SteeredGait` is the benchmark's :class:`~experiments.compare.GaitController` walking at
+:class:`SteeredGait` is the benchmark's :class:`~envs.batch_controllers.GaitController` walking at
 the live command: the gait's direction, foottip speed and yaw rate follow (vx, vy, yaw rate)
 through :func:`hantr_rl.gait.command_arrays`, the function the residual action mode and the
 robot's runtime use.
@@ -26,10 +26,10 @@ import jax
 import mujoco
 import numpy as np
 
+from envs.batch_controllers import Controller, GaitController, StepOut
 from envs.batch_env import BatchLocomotion
 from envs.gait_policy import layout_slices, privileged_slices
 from envs.locomotion import CommandConfig, LocomotionConfig
-from experiments.compare import Controller, GaitController, StepOut
 from hantr_rl import gait, gait_np, spec
 
 __all__ = [
@@ -106,7 +106,7 @@ def apply_key(command: Sequence[float], key: int, limits: CommandConfig) -> tupl
 
 
 class SteeredGait(GaitController):
-    """The benchmark's :class:`~experiments.compare.GaitController`, walking at a live command.
+    """The benchmark's :class:`~envs.batch_controllers.GaitController`, walking at a live command.
 
     Each period :meth:`steer` sets the gait's direction of travel, foottip speed and yaw rate
     from (vx, vy, yaw rate) with :func:`hantr_rl.gait.command_arrays`, the function through
@@ -177,7 +177,7 @@ class PlaySession:
     """One environment of the benchmark's backend under a controller, stepped one period a call.
 
     Args:
-        controller: a :class:`~experiments.compare.Controller`; a :class:`SteeredGait` follows
+        controller: a :class:`~envs.batch_controllers.Controller`; a :class:`SteeredGait` follows
             the command's direction and speed.
         base: the task before the controller adapts it (terrain, overrides).
         command: the initial (vx, vy, yaw rate) [m/s, m/s, rad/s].

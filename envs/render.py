@@ -77,7 +77,6 @@ import abc  # noqa: E402
 import argparse  # noqa: E402
 import copy  # noqa: E402
 import math  # noqa: E402
-import tempfile  # noqa: E402
 from collections.abc import Callable, Mapping, Sequence  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -91,7 +90,8 @@ from envs import hantr_model, terrain  # noqa: E402
 from envs.batch_env import BatchLocomotion  # noqa: E402
 from envs.contract_task import check_contract, policy_action, task_config  # noqa: E402
 from envs.locomotion import Locomotion, LocomotionConfig, default_config  # noqa: E402
-from hantr_rl import kinematics_np, spec  # noqa: E402
+from hantr_rl import kinematics_np, metrics, spec  # noqa: E402
+from hantr_rl.atomic import atomic_path  # noqa: E402
 from hantr_rl.config import override, parse_overrides  # noqa: E402
 
 __all__ = [
@@ -536,12 +536,6 @@ def _frame_rows(n_rows: int, dt: float, fps: float) -> np.ndarray:
     return np.minimum(rows, n_rows - 1)
 
 
-def _yaw(quat: np.ndarray) -> float:
-    """Heading of a (w, x, y, z) quaternion's x axis about world z [rad]."""
-    w, x, y, z = quat
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def render_frames(
     model: mujoco.MjModel,
     qpos: np.ndarray,
@@ -617,7 +611,7 @@ def render_frames(
         heading = (
             math.atan2(moved[1], moved[0])
             if np.hypot(*moved) > 0.05
-            else _yaw(qpos[0, adr + 3 : adr + 7])
+            else float(metrics.heading(qpos[0, adr + 3 : adr + 7]))
         )
         azimuth = math.degrees(heading) + 90.0
     free.azimuth = azimuth
@@ -711,26 +705,9 @@ def write_animation(frames: np.ndarray, path: str | os.PathLike[str], fps: float
         raise ValueError(f"frames must be (F, H, W, 3) uint8 with F >= 1, got {frames.shape}")
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        writer(frames, tmp, fps)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private; give it a new file's mode
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())  # on disk before the rename makes it visible
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:  # the writers pick the format from the suffix, kept
+        writer(frames, str(tmp), fps)
     return path
-
-
-def _umask() -> int:
-    """The process's file-creation mask (reading it means setting it, so set it back)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,6 @@ reader never sees half a file and an interrupted fit leaves none.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -23,6 +21,7 @@ from deploy.runlog import RunLog
 from envs.servo import CALIBRATION_FORMAT, CALIBRATION_VERSION
 from envs.sysid import PARAMETERS, Fit, SysidConfig
 from hantr_rl import spec
+from hantr_rl.atomic import atomic_path, write_text_atomic
 
 
 def report(fit: Fit, logs: Sequence[RunLog], config: SysidConfig) -> dict[str, Any]:
@@ -62,22 +61,10 @@ def report(fit: Fit, logs: Sequence[RunLog], config: SysidConfig) -> dict[str, A
     }
 
 
-def _atomic(path: Path, write: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def write_json(path: str | Path, document: dict[str, Any]) -> None:
     """Write ``document`` to ``path`` atomically."""
     text = json.dumps(document, indent=2, default=_plain) + "\n"
-    _atomic(Path(path), lambda tmp: tmp.write_text(text))
+    write_text_atomic(path, text)
 
 
 def _plain(value: Any) -> Any:
@@ -117,5 +104,6 @@ def write_plot(path: str | Path, fit: Fit) -> None:
         ax.legend()
     else:
         ax.set_axis_off()
-    _atomic(Path(path), lambda tmp: fig.savefig(tmp, dpi=100))
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)

@@ -47,6 +47,7 @@ import numpy as np
 from deploy.bus import Bus
 from deploy.controllers import TripodGaitController
 from deploy.runtime import Runtime, RuntimeConfig
+from envs import batch_controllers
 from envs.locomotion import CommandConfig, LocomotionConfig, RandomizationConfig
 from envs.virtual_robot import MujocoBackend, VirtualRobot
 from experiments import _report, compare
@@ -116,7 +117,7 @@ def _controller(name: str, speed: float, period: float, bundle: Any, imu: Any) -
         from deploy.controllers import PolicyController
 
         return PolicyController(bundle, imu if bundle.contract.needs_imu else None)
-    return TripodGaitController(compare.gait_params(name, speed, period, "runtime"))
+    return TripodGaitController(batch_controllers.gait_params(name, speed, period, "runtime"))
 
 
 def run_on_bus(
@@ -253,8 +254,8 @@ def sim_metrics(name: str, speed: float, seconds: float, warmup: float, bundle: 
         command=CommandConfig(resample_time=1e4),
         randomization=RandomizationConfig(enabled=False),
     )
-    ctrl = compare.LearnedController(bundle.path) if name == "learned" else None
-    ctrl = ctrl or compare.GaitController(name)
+    ctrl = batch_controllers.LearnedController(bundle.path) if name == "learned" else None
+    ctrl = ctrl or batch_controllers.GaitController(name)
     cfg = ctrl.config(base)
     steps = int(round(seconds / cfg.ctrl_dt))
     base = dataclasses.replace(base, episode_length=steps + 1)

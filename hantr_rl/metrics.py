@@ -220,6 +220,16 @@ def height_std(height: np.ndarray) -> np.ndarray:
         return np.nanstd(h, axis=0) if np.isnan(h).any() else h.std(axis=0)
 
 
+def heading(quat: np.ndarray) -> np.ndarray:
+    """Heading [rad] of the torso's x axis about world z, of unit (w, x, y, z) quaternions.
+
+    ``quat`` (..., 4) -> (...,): MuJoCo's free-joint orientation, the yaw that
+    :func:`yaw_drift` takes.
+    """
+    w, x, y, z = np.moveaxis(np.asarray(quat), -1, 0)
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
 def yaw_drift(heading: np.ndarray, dt: float) -> np.ndarray:
     """Absolute net heading change per second [rad/s] per episode, (T, N) [rad] -> (N,)."""
     h = np.unwrap(_check("heading", heading, 2), axis=0)

@@ -16,15 +16,14 @@ section in the R0 xz plane like the thesis's Fig. 13, and print a short kinemati
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
 
 from hantr_rl import kinematics_np as kn
 from hantr_rl import spec
+from hantr_rl.atomic import atomic_path
 
 
 @dataclass(frozen=True)
@@ -181,16 +180,8 @@ def plot_xz_section(path: str, leg: int = 0, n_rays: int = 181) -> tuple[Frontie
 
 
 def _atomic_savefig(fig, path: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=directory)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from envs import batch_controllers
 from envs.contract_task import check_contract
 from envs.locomotion import Locomotion, LocomotionConfig
 from experiments import compare
@@ -43,7 +44,7 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_report_files_and_rows(report: Path) -> None:
     names = {p.name for p in report.iterdir()}
     assert {"results.md", "results.csv", "torso_height.png", "compare_speed.png"} <= names
-    assert not [n for n in names if n.endswith(".tmp")]
+    assert not [n for n in names if n.startswith(".")]  # no temporary file left
     with open(report / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 3 * len(compare.METRICS)  # three gaits, one terrain, one speed
@@ -60,7 +61,7 @@ def test_report_files_and_rows(report: Path) -> None:
 
 def test_thesis_loop_tripod_runs_table6_on_its_loop_and_says_what_it_cannot_walk() -> None:
     base = LocomotionConfig(init_yaw=0.0)
-    ctrl = compare.GaitController("tripod_thesis")
+    ctrl = batch_controllers.GaitController("tripod_thesis")
     cfg = ctrl.config(base)
     assert (cfg.bus_schedule, cfg.ctrl_dt) == ("thesis", spec.CONTROL_PERIOD)
     assert ctrl.cannot_walk(base, SPEED) is None
@@ -71,7 +72,7 @@ def test_thesis_loop_tripod_runs_table6_on_its_loop_and_says_what_it_cannot_walk
     why = ctrl.cannot_walk(base, 0.3)
     assert why is not None and "lift_height" in why
     # The environment's tripod follows the runtime loop's table.
-    tripod = compare.GaitController("tripod")
+    tripod = batch_controllers.GaitController("tripod")
     assert tripod._params(tripod.config(base), 0.3).strike_table == base.bus_schedule
     args = compare.parse_args(["--seeds", "2"])
     md = compare.markdown([], args, {("tripod_thesis", 0.3): why})
@@ -79,7 +80,7 @@ def test_thesis_loop_tripod_runs_table6_on_its_loop_and_says_what_it_cannot_walk
 
 
 def test_gait_speed_mapping() -> None:
-    for mode in compare.GAIT_MODES.values():
+    for mode in batch_controllers.GAIT_MODES.values():
         for v in (0.05, 0.2, 0.35):
             p = GaitParams.for_body_speed(v, mode=mode, direction=1.0)
             assert p.support_speed() == pytest.approx(v, rel=SUPPORT_SPEED_TOL)
@@ -113,7 +114,7 @@ def _zero_bundle(path: Path, task: Locomotion) -> Path:
 
 def test_learned_controller_runs_through_the_contract(tmp_path: Path) -> None:
     task = Locomotion(LocomotionConfig(use_imu=False))
-    ctrl = compare.LearnedController(_zero_bundle(tmp_path / "bundle", task))
+    ctrl = batch_controllers.LearnedController(_zero_bundle(tmp_path / "bundle", task))
     base = LocomotionConfig(init_yaw=0.0, episode_length=100)
     cfg = ctrl.config(base)
     assert cfg.use_imu is False and cfg.action_mode == "joint"
@@ -126,7 +127,7 @@ def test_learned_controller_runs_through_the_contract(tmp_path: Path) -> None:
 
 def test_contract_mismatch_is_refused(tmp_path: Path) -> None:
     task = Locomotion(LocomotionConfig(use_imu=False))
-    bundle = compare.LearnedController(_zero_bundle(tmp_path / "bundle", task)).contract
+    bundle = batch_controllers.LearnedController(_zero_bundle(tmp_path / "bundle", task)).contract
     with pytest.raises(ValueError, match="observation layout"):
         check_contract(bundle, Locomotion(LocomotionConfig(use_imu=True)))
 
@@ -179,12 +180,12 @@ def test_constant_learned_thresholds_reproduce_the_fixed_table() -> None:
 
     base = LocomotionConfig(init_yaw=0.0, episode_length=100)
     speeds = np.full(2, SPEED)
-    fixed = compare.run_batch(compare.GaitController("tripod"), base, speeds, 60, seed=2)
+    fixed = compare.run_batch(batch_controllers.GaitController("tripod"), base, speeds, 60, seed=2)
     foottip = GaitParams.for_body_speed(SPEED).foottip_speed
     # ``tripod`` follows the table made for the environment's loop.
     model = th.ThresholdModel.constant(strike_threshold(foottip, base.bus_schedule))
     learned = compare.run_batch(
-        compare.GaitController("tripod_learned_thr", model), base, speeds, 60, seed=2
+        batch_controllers.GaitController("tripod_learned_thr", model), base, speeds, 60, seed=2
     )
     np.testing.assert_array_equal(learned.detected, fixed.detected)
     np.testing.assert_allclose(learned.torso_xy, fixed.torso_xy, atol=1e-9)
@@ -199,7 +200,10 @@ def test_residual_bundle_walks_its_gait(tmp_path: Path) -> None:
     gait = GaitParams(stride=0.04, descent_depth=0.01)
     task = Locomotion(LocomotionConfig(use_imu=False, action_mode="residual", gait=gait))
     path = _zero_bundle(tmp_path / "bundle", task)
-    learned, alone = compare.LearnedController(path), compare.ZeroResidualController(path)
+    learned, alone = (
+        batch_controllers.LearnedController(path),
+        batch_controllers.ZeroResidualController(path),
+    )
     base = LocomotionConfig(init_yaw=0.0, episode_length=100)
     cfg = learned.config(base)
     assert cfg.action_mode == "residual" and cfg.gait == task.gait_params

@@ -139,7 +139,7 @@ def test_calibration_command_writes_report_and_plots(tmp_path: Path) -> None:
     assert "| thesis 50 ms | leg | 0.1 | down | 45 | 10 |" in text  # thesis 4.2.1's angles
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert pngs == ["error_vs_time_thesis_femur_tibia.png", "error_vs_time_thesis_leg.png"]
-    assert not list(tmp_path.glob(".*.tmp")) and not list(tmp_path.glob(".*.png"))
+    assert not list(tmp_path.glob(".*"))  # no temporary file left
 
 
 def test_gait_stance_swings_the_gaits_segment_c_inside_the_workspace() -> None:

@@ -166,3 +166,24 @@ def test_lifts_effort_slip_falls():
     fell = np.zeros((10, 3), bool)
     fell[7, 1] = True
     np.testing.assert_array_equal(metrics.falls(fell), [0.0, 1.0, 0.0])
+
+
+def test_heading_is_the_torso_x_axis_about_world_z():
+    """A yaw quaternion gives its angle; a pitched and yawed one the yaw of its x axis."""
+    angles = np.array([-3.0, -1.0, 0.0, 0.5, 2.5])
+    yaw_only = np.stack([np.cos(angles / 2), 0 * angles, 0 * angles, np.sin(angles / 2)], -1)
+    np.testing.assert_allclose(metrics.heading(yaw_only), angles, atol=1e-12)
+    yaw, pitch = 0.7, 0.3  # Rz(yaw) Ry(pitch): x axis (cos p cos y, cos p sin y, -sin p)
+    qz = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    qy = np.array([np.cos(pitch / 2), 0.0, np.sin(pitch / 2), 0.0])
+    w1, x1, y1, z1 = qz
+    w2, x2, y2, z2 = qy
+    q = np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+    assert metrics.heading(q) == pytest.approx(yaw, abs=1e-12)

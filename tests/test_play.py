@@ -19,8 +19,8 @@ import pytest
 
 from envs import play
 from envs import play_session as ps
+from envs.batch_controllers import TERRAINS, LearnedController
 from envs.locomotion import CommandConfig, Locomotion, LocomotionConfig
-from experiments.compare import TERRAINS, LearnedController
 from hantr_rl import gait, spec
 from hantr_rl.config import ConfigError
 from training import export

@@ -69,10 +69,11 @@ def test_pretrained_bundle_is_the_default_tasks() -> None:
 
 
 def test_pretrained_policy_walks() -> None:
+    from envs import batch_controllers
     from experiments import compare
     from hantr_rl import metrics
 
-    ctrl = compare.LearnedController(PRETRAINED)
+    ctrl = batch_controllers.LearnedController(PRETRAINED)
     base = compare.LocomotionConfig(init_yaw=0.0)
     speeds = np.full(4, WALK_SPEED)
     dt = ctrl.contract.control_period
