@@ -131,16 +131,20 @@ def step(
         return _core.step(np, p, state, present, goal, threshold_ticks, detected, _plan(p))
 
 
-_last_plan: list[Any] = [None, None]
+_last_plan: tuple[GaitArrays | None, GaitPlan | None] = (None, None)
 """The last parameters :func:`step` ran and their :func:`hantr_rl._gait_core.plan`: a runtime
 walks one command (one :class:`GaitArrays`) for many periods, and the plan was a sixth of a
-period's work in numpy. Kept by identity, with the arrays, so it cannot outlive them."""
+period's work in numpy. Kept by identity, with the arrays, so it cannot outlive them; one
+immutable pair, read once, so that threads stepping other parameters cannot mix them up."""
 
 
 def _plan(p: GaitArrays) -> GaitPlan:
-    if _last_plan[0] is not p:
-        _last_plan[:] = [p, _core.plan(np, p)]
-    return _last_plan[1]
+    global _last_plan
+    kept, walk = _last_plan
+    if kept is not p or walk is None:
+        walk = _core.plan(np, p)
+        _last_plan = (p, walk)
+    return walk
 
 
 def target_heights(params: GaitParams | GaitArrays, state: GaitState) -> Any:
