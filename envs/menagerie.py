@@ -44,7 +44,7 @@ import numpy as np
 from envs import hantr_model
 from envs.hantr_model import ModelOptions
 from hantr_rl import spec
-from hantr_rl.atomic import write_bytes_atomic
+from hantr_rl.atomic import write_text_atomic
 
 __all__ = [
     "ASSET_DIR",
@@ -263,11 +263,7 @@ def stale_files(folder: str | Path = ASSET_DIR) -> list[str]:
 
 def write_assets(folder: str | Path = ASSET_DIR) -> list[Path]:
     """Write every file to ``folder`` (created), each atomically; returns the paths."""
-    paths = []
-    for name, text in generate().items():
-        write_bytes_atomic(Path(folder) / name, text.encode("utf-8"))  # as check compares
-        paths.append(Path(folder) / name)
-    return paths
+    return [write_text_atomic(Path(folder) / name, text) for name, text in generate().items()]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -17,7 +17,9 @@ import matplotlib
 matplotlib.use("Agg")  # headless: no display on the training machines or the robot
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen before pyplot loads)
 
-from hantr_rl.atomic import atomic_path, write_bytes_atomic  # noqa: E402
+from hantr_rl.atomic import atomic_path  # noqa: E402
+from hantr_rl.atomic import write_bytes_atomic as atomic_write_bytes  # noqa: E402
+from hantr_rl.atomic import write_text_atomic as atomic_write_text  # noqa: E402
 
 __all__ = [
     "DEFAULT_OUT_ROOT",
@@ -39,17 +41,6 @@ def out_dir(name: str, out: str | os.PathLike[str] | None) -> Path:
     path = Path(out) if out is not None else DEFAULT_OUT_ROOT / name
     path.mkdir(parents=True, exist_ok=True)
     return path
-
-
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (:mod:`hantr_rl.atomic`)."""
-    write_bytes_atomic(path, data)
-    return Path(path)
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """Write UTF-8 ``text`` to ``path`` atomically (see :func:`atomic_write_bytes`)."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def new_figure(rows: int = 1, cols: int = 1, **kwargs: Any) -> tuple[Any, Any]:

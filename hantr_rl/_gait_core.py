@@ -749,20 +749,18 @@ def step(
     # 4. Swinging legs walk their segment's straight line at foottip_speed. They are exactly
     # the legs outside the support, so step 3's choice does not change where they go.
     moving = ~support
-    step_len = w.step_len
     vec = seg_end - feet
     dist2 = xp.sum(vec * vec, axis=-1)
     dist = xp.sqrt(xp.where(dist2 > _TINY * _TINY, dist2, 1.0))
-    reached = ~(dist2 > _TINY * _TINY) | (dist <= step_len + _REACH_TOL)
-    frac = xp.where(reached, 1.0, step_len / dist)
+    reached = ~(dist2 > _TINY * _TINY) | (dist <= w.step_len + _REACH_TOL)
+    frac = xp.where(reached, 1.0, w.step_len / dist)
     swung = xp.where(moving[:, None], feet + vec * frac[:, None], feet)
     swung = xp.where((moving & reached)[:, None], seg_end, swung)  # land exactly on the corner
     # B and C end where the plan says (the touchdown point), B at the height A rose to.
     end_b = _with_z(xp, w.end_b, seg_end[:, 2])
-    end_c = w.end_c
     done = moving & reached
     seg_end = xp.where((done & (seg == RISE))[:, None], end_b, seg_end)
-    seg_end = xp.where((done & (seg == TRAVEL))[:, None], end_c, seg_end)
+    seg_end = xp.where((done & (seg == TRAVEL))[:, None], w.end_c, seg_end)
     nxt = xp.where(seg == RISE, TRAVEL, xp.where(seg == TRAVEL, DESCEND, JOINED))
     seg = xp.where(done, nxt, seg).astype(xp.int32)
 
