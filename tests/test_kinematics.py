@@ -70,14 +70,22 @@ def random_q(rng: np.random.Generator, n: int, lo=spec.JOINT_LOWER, hi=spec.JOIN
 legs_st = st.integers(0, spec.NUM_LEGS - 1)
 
 
+TINY_INPUT = 1e-150
+"""Inputs below this magnitude are drawn as exact zeros: their products can be subnormal."""
+
+
 def finite(lo: float, hi: float) -> st.SearchStrategy[float]:
-    """Floats in [lo, hi], without subnormals.
+    """Floats in [lo, hi], without subnormals, nor values whose products can be subnormal.
 
     XLA's CPU backend flushes subnormals to zero and numpy does not, so at a singular point (a
     target at J0, say) a 1e-311 component picks the other branch of an atan2 in one twin only.
-    No sensor or command reaches 1e-308 of a metre or radian; the twins agree on everything else.
+    The same holds for a normal 2.2e-308 beside a 1: their product in eq. 7's cross product is
+    subnormal (found by this test: orientation (-2.2e-308, 0.59, -2.2e-308), target at R0's
+    origin, q0 = +-90 deg in the twins). No sensor or command reaches 1e-150 of a metre or
+    radian; the twins agree on everything else.
     """
-    return st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)
+    floats = st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)
+    return floats.map(lambda x: 0.0 if abs(x) < TINY_INPUT else x)
 
 
 q_st = hnp.arrays(np.float64, (4,), elements=finite(-math.pi, math.pi))
