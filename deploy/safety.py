@@ -28,7 +28,7 @@ import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 
@@ -163,6 +163,34 @@ class SafetyLimits:
         return np.clip(q, self.lower, self.upper)
 
 
+def gate_goal(xp: Any, goal: Any, last: Any, lower: Any, upper: Any, max_step: Any) -> Any:
+    """The safety filter's rule for one cycle's goals, over an array namespace (pure).
+
+    Non-finite entries hold ``last``; the rest are clipped to ``[lower, upper]``, then to
+    ``last +- max_step``. :meth:`SafetyFilter.filter` runs it on the robot, and the simulator
+    (``envs.locomotion.Locomotion.control``, with jax.numpy) on every control step, so that a
+    policy trains on the goals the robot will send: a residual policy's Femur and Tibia goals
+    outrun the default rate limit in about a third of its cycles.
+
+    Args:
+        xp: numpy or jax.numpy.
+        goal: the controller's goals (..., 24) [rad].
+        last: the last safe goals (..., 24) [rad], inside the limits.
+        lower: lowest goal per servo (24,) [rad].
+        upper: highest goal per servo (24,) [rad].
+        max_step: largest change per cycle (24,) [rad]: ``max_rate * period``.
+
+    Returns:
+        The safe goals (..., 24) [rad].
+    """
+    safe = xp.where(xp.isfinite(goal), goal, last)
+    safe = xp.clip(safe, lower, upper)
+    safe = xp.clip(safe, last - max_step, last + max_step)
+    # Belt and braces: the clip above cannot leave the limits while last is inside them,
+    # but a last set by hand (tests, a changed limit) must not open a hole.
+    return xp.clip(safe, lower, upper)
+
+
 class SafetyFilter:
     """The single gate every goal passes: finite, inside the limits, rate-limited.
 
@@ -217,12 +245,7 @@ class SafetyFilter:
             raise ValueError(f"goal must be 24 numbers [rad], got {goal!r:.80}") from exc
         if g.shape != (spec.NUM_JOINTS,):
             raise ValueError(f"goal must have {spec.NUM_JOINTS} entries [rad], got {g.size}")
-        safe = np.where(np.isfinite(g), g, last)
-        safe = np.clip(safe, self.limits.lower, self.limits.upper)
-        safe = np.clip(safe, last - self._step, last + self._step)
-        # Belt and braces: the clip above cannot leave the limits while last is inside them,
-        # but a last set by hand (tests, a changed limit) must not open a hole.
-        safe = np.clip(safe, self.limits.lower, self.limits.upper)
+        safe = gate_goal(np, g, last, self.limits.lower, self.limits.upper, self._step)
         with np.errstate(invalid="ignore"):
             self.clipped += int(np.count_nonzero(~(safe == g)))
         self._last = safe

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from deploy import safety
 from deploy import schedule as bus
 from envs import hantr_model, terrain
 from envs.curriculum import TerrainCurriculum
@@ -226,6 +227,12 @@ class LocomotionConfig:
     yet separated."""
     cable_safe: bool = True
     """Clip Coxa goals to +-90 deg (the real robot's cable limit)."""
+    goal_rate_limit: bool = True
+    """Pass every control step's goals through the runtime's safety gate
+    (:func:`deploy.safety.gate_goal`): each servo's goal moves at most the AX-12A's no-load speed
+    times ``ctrl_dt`` from the last one, as ``hantr-deploy``'s safety filter lets it. Off, the
+    simulator sends goals the robot would not (before 2026-12-23 it did: a residual policy then
+    walked 5.8 % faster through the runtime than here, docs/robot.md)."""
     use_imu: bool = True
     """Give the actor the IMU (gyro and gravity direction)."""
     gait_frequency: float = 1.5
@@ -432,6 +439,9 @@ class Locomotion:
         hi = spec.JOINT_UPPER_CABLE_SAFE if cfg.cable_safe else spec.JOINT_UPPER
         self.goal_lo = np.tile(lo, spec.NUM_LEGS)
         self.goal_hi = np.tile(hi, spec.NUM_LEGS)
+        # The runtime's default rate limit, read from its owner (deploy.safety.SafetyLimits).
+        self.goal_step = safety.SafetyLimits().max_rate * cfg.ctrl_dt
+        """Largest goal change per control step (24,) [rad] (``goal_rate_limit``)."""
         self.schedule = cfg.schedule
         self.sim_timing = bus.sim_timing(self.schedule, cfg.sim_dt)
         self._foot_friction = float(m.geom_friction[idx.foot_geom_id[0], 0])
@@ -678,6 +688,8 @@ class Locomotion:
         Decoded by the contract (:func:`hantr_rl.contract.decode_action`), as on the robot:
         foottip offsets from the home feet (``foottip``, a leg without an IKT solution keeping
         the previous goal) or from the gait's targets (``residual``, keeping the gait's goal).
+        Then, with ``goal_rate_limit``, through the runtime's safety gate from the last goal
+        (:func:`deploy.safety.gate_goal`), as ``hantr-deploy`` sends them.
         """
         mode = self.config.action_mode
         base = fallback = None
@@ -685,7 +697,10 @@ class Locomotion:
             base, fallback = info["gait"].feet, info["gait"].q_goal
         elif mode == "foottip":
             base, fallback = self.home_feet, info["goal"]
-        return sim2real.decode_action(jnp, self.contract, action, base_feet=base, fallback=fallback)
+        goal = sim2real.decode_action(jnp, self.contract, action, base_feet=base, fallback=fallback)
+        if not self.config.goal_rate_limit:
+            return goal
+        return safety.gate_goal(jnp, goal, info["goal"], self.goal_lo, self.goal_hi, self.goal_step)
 
     def servo(self, info: dict[str, Any], goal: Any, q: Any, qd: Any, xp: Any = jnp) -> Any:
         """Joint torques of the 24 AX-12A servos [N m] (pure, over ``xp``).

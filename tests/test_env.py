@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from deploy.safety import SafetyFilter, SafetyLimits
 from envs.batch_env import BatchLocomotion
 from envs.locomotion import Locomotion, default_config
 from envs.mjx_env import MjxLocomotion
@@ -268,7 +269,11 @@ def test_truncation_and_auto_reset():
 
 
 def test_foottip_actions_go_through_the_ikt():
-    cfg = override(default_config(), {"action_mode": "foottip", "randomization.enabled": False})
+    # The decoding alone: the runtime's rate limit is tested below.
+    cfg = override(
+        default_config(),
+        {"action_mode": "foottip", "randomization.enabled": False, "goal_rate_limit": False},
+    )
     task = Locomotion(cfg)
     assert task.action_size == 18
     info, _, _ = task.reset(jax.random.PRNGKey(0))
@@ -284,9 +289,43 @@ def test_foottip_actions_go_through_the_ikt():
 
 
 def test_goals_respect_the_cable_limit():
-    task = Locomotion(override(default_config(), {"joint_action_scale": 3.0}))
+    # The contract's clip alone: the rate limit would take several steps to get there.
+    cfg = override(default_config(), {"joint_action_scale": 3.0, "goal_rate_limit": False})
+    task = Locomotion(cfg)
     info, _, _ = task.reset(jax.random.PRNGKey(0))
     goal = np.asarray(task.control(info, jnp.ones(24))).reshape(6, 4)
     assert np.all(np.abs(goal[:, 0]) <= spec.COXA_CABLE_LIMIT + 1e-6)
     assert np.all(goal <= spec.JOINT_UPPER + 1e-6)
     assert math.isclose(float(goal[0, 0]), spec.COXA_CABLE_LIMIT, rel_tol=1e-6)
+
+
+GATE_TOL = 1e-6
+"""[rad] float32 goals of the simulator against the runtime's float64 filter."""
+
+
+@pytest.mark.parametrize("mode", ["residual", "joint"])
+def test_simulator_sends_only_goals_the_runtime_safety_filter_passes(mode):
+    """Random actions through the simulator, its goals through ``hantr-deploy``'s filter.
+
+    The simulator's goals are what the robot's :class:`deploy.safety.SafetyFilter` would send
+    for them: each step within the AX-12A's no-load speed times the period of the last, so the
+    filter leaves them as they are. Random actions outrun that bound, so it is reached.
+    """
+    cfg = override(default_config(), {"action_mode": mode, "randomization.enabled": False})
+    env = BatchLocomotion(2, config=cfg, nthread=1, seed=3)
+    env.reset()
+    rng = np.random.default_rng(0)
+    goals = [np.asarray(env.info["goal"], np.float64)]
+    for _ in range(20):
+        env.step(rng.uniform(-1, 1, (2, env.task.action_size)).astype(np.float32))
+        goals.append(np.asarray(env.info["goal"], np.float64))
+    step = SafetyLimits().max_rate * cfg.ctrl_dt
+    for i in range(2):
+        filt = SafetyFilter(period=cfg.ctrl_dt)
+        filt.reset(goals[0][i])
+        biggest = 0.0
+        for before, goal in zip(goals[:-1], goals[1:], strict=True):
+            np.testing.assert_allclose(filt.filter(goal[i]), goal[i], atol=GATE_TOL)
+            assert np.all(np.abs(goal[i] - before[i]) <= step + GATE_TOL)
+            biggest = max(biggest, float(np.max(np.abs(goal[i] - before[i]) / step)))
+        assert biggest > 0.99  # the bound was reached: without the gate these actions exceed it

@@ -120,8 +120,10 @@ def test_zero_residual_is_the_tripod_gait() -> None:
     worst = 0.0
     for _ in range(STEPS):
         action, state, _ = policy.act(obs["state"], state)
+        # The goals each simulator sends, both through the runtime's safety gate.
         goal = np.asarray(res._control_fn(res.info, zero))
-        worst = max(worst, float(np.max(np.abs(goal - action))))
+        sent = np.asarray(ref._control_fn(ref.info, action))
+        worst = max(worst, float(np.max(np.abs(goal - sent))))
         res.step(zero)
         obs = ref.step(action).obs
     assert worst < ATOL_GOAL_VS_GAIT
@@ -161,7 +163,8 @@ def test_the_gait_under_the_policy_turns_when_the_task_says(turns: bool) -> None
 
 
 def test_residual_offsets_the_gait_targets() -> None:
-    task = Locomotion(_config(action_mode="residual"))
+    # The decoding alone, without the runtime's rate limit (tested in test_env.py).
+    task = Locomotion(_config(action_mode="residual", goal_rate_limit=False))
     assert task.action_size == 3 * spec.NUM_LEGS
     names = [s.name for s in task.observation_layout()]
     k = names.index("gait_phase")
@@ -195,6 +198,7 @@ def test_runtime_reproduces_the_environment(residual_env: BatchLocomotion, tmp_p
 
     from deploy.bundle import load_bundle
     from deploy.controllers import ControlInput, PolicyController
+    from deploy.safety import SafetyFilter
     from training.export import contract as make_contract
 
     env = residual_env
@@ -213,6 +217,9 @@ def test_runtime_reproduces_the_environment(residual_env: BatchLocomotion, tmp_p
     cmd = np.asarray(env.info["command"][0], dtype=float)
     assert math.hypot(cmd[0], cmd[1]) > 0.05, "pick a seed whose command walks"
     ctrl.reset(np.asarray(env.info["goal"][0]))
+    # The runtime's safety filter, which the simulator's goals pass through as well.
+    filt = SafetyFilter(period=task.config.ctrl_dt)
+    filt.reset(np.asarray(env.info["goal"][0], dtype=float))
 
     def control_input() -> ControlInput:
         ticks = np.asarray(env.info["present_ticks"][0]).astype(np.int64)
@@ -225,7 +232,7 @@ def test_runtime_reproduces_the_environment(residual_env: BatchLocomotion, tmp_p
     strikes_or_swings = 0
     for _ in range(STEPS):
         inp = control_input()
-        goal_rt = ctrl.act(inp)
+        goal_rt = filt.filter(ctrl.act(inp))
         np.testing.assert_allclose(ctrl.observations.out, obs, atol=ATOL_OBS_RUNTIME, rtol=0)
         action = ctrl.last_action.astype(np.float32)[None]
         goal_env = np.asarray(env._control_fn(env.info, action))[0]

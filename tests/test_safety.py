@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from deploy.safety import Action, SafetyFilter, SafetyLimits, SafetyMonitor
+from deploy.safety import Action, SafetyFilter, SafetyLimits, SafetyMonitor, gate_goal
 from hantr_rl import spec
 
 PERIOD = 0.02
@@ -70,6 +70,30 @@ def test_goal_ticks_of_any_angle_stay_inside(q: np.ndarray) -> None:
     f.reset(np.zeros(N))
     ticks = f.goal_ticks(q)
     assert _in_limits(spec.ticks_to_rad(ticks), f.limits)
+
+
+GATE_TOL_F32 = 1e-6
+"""[rad] jax.numpy's float32 gate against numpy's float64 one."""
+
+
+def test_the_gate_is_one_rule_for_the_filter_numpy_and_jax() -> None:
+    """The filter runs :func:`gate_goal` on numpy; the simulator runs it on jax.numpy."""
+    import jax.numpy as jnp
+
+    lim = SafetyLimits()
+    step = lim.max_rate * PERIOD
+    rng = np.random.default_rng(4)
+    f = SafetyFilter(lim, PERIOD)
+    last = f.reset(rng.uniform(lim.lower, lim.upper))
+    for _ in range(20):
+        goal = last + rng.normal(0.0, 0.3, N)
+        goal[rng.integers(N)] = rng.choice([np.nan, np.inf, -np.inf, 9.0, -9.0])
+        expected = gate_goal(np, goal, last, lim.lower, lim.upper, step)
+        np.testing.assert_array_equal(f.filter(goal), expected)
+        f32 = [jnp.asarray(a, jnp.float32) for a in (goal, last, lim.lower, lim.upper, step)]
+        np.testing.assert_allclose(np.asarray(gate_goal(jnp, *f32)), expected, atol=GATE_TOL_F32)
+        assert np.all(np.abs(expected - last) <= step + RATE_TOL)
+        last = expected
 
 
 def test_nan_entries_hold_and_finite_ones_move() -> None:
