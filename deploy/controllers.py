@@ -85,7 +85,9 @@ class Controller(Protocol):
 
     ``home`` is the pose to stand up to before the first :meth:`act` (24,) [rad]; ``reset``
     starts an episode from the present joint angles; ``act`` returns joint goals (24,) [rad]
-    in servo ID order, which the runtime passes through its safety filter.
+    in servo ID order, which the runtime passes through its safety filter. A controller with
+    ``rate_limited = False`` (the thesis's gaits) is spared the filter's rate limit, never its
+    joint limits; the runtime reads ``getattr(controller, "rate_limited", True)``.
     """
 
     name: str
@@ -189,6 +191,12 @@ class TripodGaitController:
     """
 
     name = "tripod"
+    rate_limited = False
+    """The thesis's gait runs as the thesis ran it, without the safety filter's rate limit: its
+    goals jump by up to 0.6 rad a cycle (a support triplet levelled at a stride switch, a leg
+    frozen at its strike), and the rate limit, capping them at the AX-12A's no-load speed, hid
+    most of the regulating error that its strike detection reads (Table 6 at 0.5 m/s detected
+    no strike in the simulator with it, 24 without). The joint limits still apply."""
 
     def __init__(
         self, params: Any = None, threshold_model: Any = None, detector: Any = None

@@ -246,6 +246,8 @@ class Runtime:
         self.period = self.config.period
         self._schedule = self.config.schedule
         self.filter = SafetyFilter(self.config.limits, self.period)
+        # The controller's goals in the loop; ramps and poses are always rate-limited.
+        self._rate_limited = bool(getattr(controller, "rate_limited", True))
         self.monitor = SafetyMonitor(self.config.limits)
         self.sit = sit_pose() if self.config.sit is None else np.asarray(self.config.sit, float)
         self.summary = RunSummary()
@@ -449,7 +451,7 @@ class Runtime:
             self.imu.poll()  # never waits: what the MTi's own port holds
         t_read = self.clock()
         goal, action, note = decide(reading)
-        safe = self.filter.filter(goal)
+        safe = self.filter.filter(goal, rate_limited=self._rate_limited)
         ticks = self.filter.goal_ticks()
         self._goal_ticks = ticks  # once a cycle: also the next cycle's ControlInput.goal_ticks
         t_compute = self.clock()

@@ -168,9 +168,9 @@ def gate_goal(xp: Any, goal: Any, last: Any, lower: Any, upper: Any, max_step: A
 
     Non-finite entries hold ``last``; the rest are clipped to ``[lower, upper]``, then to
     ``last +- max_step``. :meth:`SafetyFilter.filter` runs it on the robot, and the simulator
-    (``envs.locomotion.Locomotion.control``, with jax.numpy) on every control step, so that a
-    policy trains on the goals the robot will send: a residual policy's Femur and Tibia goals
-    outrun the default rate limit in about a third of its cycles.
+    (``envs.locomotion.Locomotion.control``, with jax.numpy) on every control step of a policy,
+    so that a policy trains on the goals the robot will send: a residual policy's Femur and
+    Tibia goals outrun the default rate limit in about half of its cycles.
 
     Args:
         xp: numpy or jax.numpy.
@@ -227,12 +227,16 @@ class SafetyFilter:
         self._last = self.limits.clip(q)
         return self._last.copy()
 
-    def filter(self, goal: np.ndarray | Sequence[float]) -> np.ndarray:
+    def filter(
+        self, goal: np.ndarray | Sequence[float], *, rate_limited: bool = True
+    ) -> np.ndarray:
         """Safe goal (24,) [rad] nearest to ``goal`` (24,) [rad].
 
         Non-finite entries hold the last safe goal; the rest are clipped to the joint limits,
         then to ``last +- max_rate * period``. Because the last safe goal lies inside the limits,
-        the second clip keeps the result inside them.
+        the second clip keeps the result inside them. ``rate_limited=False`` leaves out the rate
+        limit (the runtime's choice for the thesis's gaits, see
+        :attr:`deploy.controllers.TripodGaitController.rate_limited`); the limits still hold.
 
         Raises:
             ValueError: ``goal`` does not have 24 entries (a controller bug, not a value to
@@ -245,7 +249,8 @@ class SafetyFilter:
             raise ValueError(f"goal must be 24 numbers [rad], got {goal!r:.80}") from exc
         if g.shape != (spec.NUM_JOINTS,):
             raise ValueError(f"goal must have {spec.NUM_JOINTS} entries [rad], got {g.size}")
-        safe = gate_goal(np, g, last, self.limits.lower, self.limits.upper, self._step)
+        step = self._step if rate_limited else np.inf
+        safe = gate_goal(np, g, last, self.limits.lower, self.limits.upper, step)
         with np.errstate(invalid="ignore"):
             self.clipped += int(np.count_nonzero(~(safe == g)))
         self._last = safe

@@ -228,11 +228,14 @@ class LocomotionConfig:
     cable_safe: bool = True
     """Clip Coxa goals to +-90 deg (the real robot's cable limit)."""
     goal_rate_limit: bool = True
-    """Pass every control step's goals through the runtime's safety gate
-    (:func:`deploy.safety.gate_goal`): each servo's goal moves at most the AX-12A's no-load speed
-    times ``ctrl_dt`` from the last one, as ``hantr-deploy``'s safety filter lets it. Off, the
-    simulator sends goals the robot would not (before 2026-12-23 it did: a residual policy then
-    walked 5.8 % faster through the runtime than here, docs/robot.md)."""
+    """Pass a policy's goals (``joint``, ``foottip``, ``residual``) through the runtime's safety
+    gate (:func:`deploy.safety.gate_goal`) every control step: each servo's goal moves at most
+    the AX-12A's no-load speed times ``ctrl_dt`` from the last one, as ``hantr-deploy``'s safety
+    filter lets a policy's. Off, the simulator sends goals the robot would not (before
+    2026-12-23 it did: a residual policy then walked 5.8 % faster through the runtime than here,
+    docs/robot.md). ``joint_absolute`` goals (the thesis's gaits, replayed logs) are never
+    rate-limited, as the runtime spares the thesis's gaits
+    (:attr:`deploy.controllers.TripodGaitController.rate_limited`)."""
     use_imu: bool = True
     """Give the actor the IMU (gyro and gravity direction)."""
     gait_frequency: float = 1.5
@@ -688,8 +691,8 @@ class Locomotion:
         Decoded by the contract (:func:`hantr_rl.contract.decode_action`), as on the robot:
         foottip offsets from the home feet (``foottip``, a leg without an IKT solution keeping
         the previous goal) or from the gait's targets (``residual``, keeping the gait's goal).
-        Then, with ``goal_rate_limit``, through the runtime's safety gate from the last goal
-        (:func:`deploy.safety.gate_goal`), as ``hantr-deploy`` sends them.
+        Then, with ``goal_rate_limit`` and a policy's action mode, through the runtime's safety
+        gate from the last goal (:func:`deploy.safety.gate_goal`), as ``hantr-deploy`` sends them.
         """
         mode = self.config.action_mode
         base = fallback = None
@@ -698,7 +701,7 @@ class Locomotion:
         elif mode == "foottip":
             base, fallback = self.home_feet, info["goal"]
         goal = sim2real.decode_action(jnp, self.contract, action, base_feet=base, fallback=fallback)
-        if not self.config.goal_rate_limit:
+        if not self.config.goal_rate_limit or mode == "joint_absolute":
             return goal
         return safety.gate_goal(jnp, goal, info["goal"], self.goal_lo, self.goal_hi, self.goal_step)
 

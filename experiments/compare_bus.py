@@ -15,10 +15,12 @@ For each controller (the tripod gait with Table 6 thresholds, the non-adaptive g
   the servos are their own hardware: in the runtime's process its physics and its 24 replies
   took the interpreter from the loop, which then overran (``--in-process`` keeps the old way);
 - and the same controller on the batch simulator (:func:`experiments.compare.run_batch`, the
-  nominal robot, no randomisation) where readings arrive with the environment's idealised
-  latency;
+  nominal robot, no randomisation), whose bus schedule (:mod:`deploy.schedule`) and safety
+  gate (:func:`deploy.safety.gate_goal`) are the runtime's;
 
-and writes a Markdown table and CSV of forward speed, torso height standard deviation, falls and
+and writes a Markdown table and CSV of forward speed, the standard deviation of the torso's world z
+(its height above the flat floor, on both sides; the benchmark's support-plane height needs the
+feet, which the bus side does not log), falls and
 the runtime's own figures (compute per cycle, longest cycle, overruns, holds, failed reads) side
 by side. Runs are in real time: expect ``controllers x repeats x (seconds + 6)`` seconds.
 """
@@ -234,7 +236,7 @@ def _run_on_robot_process(name: str, speed: float, seconds: float, bundle: Any) 
 
 
 def bus_metrics(run: BusRun, warmup: float) -> dict[str, float]:
-    """Speed along +x, torso height std and fall of one bus run, after ``warmup`` [s]."""
+    """Speed along +x, torso world-z std and fall of one bus run, after ``warmup`` [s]."""
     keep = run.t >= warmup
     t, pos = run.t[keep], run.pos[keep]
     fell = bool(np.any(run.up < FALL_UP))
@@ -248,7 +250,10 @@ def bus_metrics(run: BusRun, warmup: float) -> dict[str, float]:
 
 
 def sim_metrics(name: str, speed: float, seconds: float, warmup: float, bundle: Any, n: int):
-    """The same controller on the batch simulator, nominal robot: per-episode metrics."""
+    """The same controller on the batch simulator, nominal robot: per-episode metrics.
+
+    ``height_std`` is the torso's world z, as the bus side measures it.
+    """
     base = LocomotionConfig(
         init_yaw=0.0,
         command=CommandConfig(resample_time=1e4),
@@ -260,7 +265,22 @@ def sim_metrics(name: str, speed: float, seconds: float, warmup: float, bundle: 
     steps = int(round(seconds / cfg.ctrl_dt))
     base = dataclasses.replace(base, episode_length=steps + 1)
     trace = compare.run_batch(ctrl, base, np.full(n, speed), steps, seed=0)
-    return compare.episode_metrics(trace, int(round(warmup / trace.dt)))
+    start = int(round(warmup / trace.dt))
+    out = compare.episode_metrics(trace, start)
+    # The bus side logs the torso alone, so both sides' height std is the torso's world z: on
+    # the flat floor, its height above the terrain. The benchmark's support-plane height also
+    # moves with the feet's contact set (1.61 against 1.24 mm for `tripod` here, measured).
+    out["height_std"] = np.array([_z_std(trace, i, start) for i in range(n)])
+    return out
+
+
+def _z_std(trace: Any, i: int, start: int) -> float:
+    """Std of episode ``i``'s torso world z from step ``start`` to its first end [m]."""
+    ends = np.flatnonzero(trace.done[:, i])
+    end = int(ends[0]) if ends.size else trace.done.shape[0]
+    if end - start < 2:
+        return math.nan
+    return float(metrics.height_std(trace.torso_z[start:end, i : i + 1])[0])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -332,7 +352,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     header = [
         "controller",
         "speed [m/s] sim / bus",
-        "height std [mm] sim / bus",
+        "z std [mm] sim / bus",
         "falls sim / bus",
         "compute [ms]",
         "period [ms]",

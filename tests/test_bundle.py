@@ -19,6 +19,7 @@ import pytest
 from deploy.bundle import BundleError, NumpyPolicy, load_bundle, parse_contract
 from deploy.controllers import ControlInput, ObservationBuilder, PolicyController
 from deploy.feedback import Reading
+from deploy.safety import SafetyFilter
 from hantr_rl import spec
 
 ATOL_OBS_VS_ENV = 1e-5
@@ -200,9 +201,12 @@ def test_joint_action_maps_like_the_environment(tmp_path: Path, contract: dict, 
     ctrl = PolicyController(load_bundle(tmp_path))
     info, _, _ = task.reset(jax.random.PRNGKey(0))
     action = np.random.default_rng(6).uniform(-1.5, 1.5, spec.NUM_JOINTS)
-    np.testing.assert_allclose(
-        ctrl.goal_from_action(action), np.asarray(task.control(info, action)), atol=1e-6
-    )
+    # The runtime's safety filter after the decoding, as the simulator's control does.
+    filt = SafetyFilter(period=task.config.ctrl_dt)
+    filt.reset(np.asarray(info["goal"], dtype=float))
+    robot = filt.filter(ctrl.goal_from_action(action))
+    np.testing.assert_allclose(robot, np.asarray(task.control(info, action)), atol=1e-6)
+    assert filt.clipped > 0  # the rate limit acted on both sides
 
 
 def test_foottip_zero_action_is_the_home_pose(tmp_path: Path, contract: dict) -> None:

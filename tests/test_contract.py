@@ -52,6 +52,15 @@ def _config(**kw: Any) -> LocomotionConfig:
     return residual_config(noise=NoiseConfig(joint_ticks=0.0, gyro=0.0, gravity=0.0), **kw)
 
 
+def _decoding_only(**kw: Any) -> LocomotionConfig:
+    """The contract's decoding alone, without the runtime's rate limit on top.
+
+    The simulator then rate-limits a policy's goals as the runtime's safety filter does; that
+    gate is compared in ``test_env.py`` and ``test_residual.py``.
+    """
+    return _config(use_imu=False, goal_rate_limit=False, **kw)
+
+
 @pytest.fixture(scope="module")
 def residual_task() -> Locomotion:
     return Locomotion(_config(action_mode="residual", use_imu=True))
@@ -234,7 +243,7 @@ def _far_action(rng: np.random.Generator) -> np.ndarray:
 
 
 def test_ikt_failure_rule_is_the_same_in_sim_and_runtime(tmp_path: Path) -> None:
-    task = Locomotion(_config(action_mode="foottip", use_imu=False, foottip_action_scale=IKT_FAR))
+    task = Locomotion(_decoding_only(action_mode="foottip", foottip_action_scale=IKT_FAR))
     c = task.contract
     doc = make_contract(task, "rsl_rl", c.observation_size, c.action_size)
     write_bundle(tmp_path, doc)
@@ -263,7 +272,7 @@ def test_ikt_failure_rule_is_the_same_in_sim_and_runtime(tmp_path: Path) -> None
 
 
 def test_residual_ikt_failure_keeps_the_gaits_goal(tmp_path: Path) -> None:
-    task = Locomotion(_config(action_mode="residual", use_imu=False, foottip_action_scale=IKT_FAR))
+    task = Locomotion(_decoding_only(action_mode="residual", foottip_action_scale=IKT_FAR))
     c = task.contract
     write_bundle(tmp_path, make_contract(task, "rsl_rl", c.observation_size, c.action_size))
     ctrl = PolicyController(load_bundle(tmp_path, backend="numpy"))
@@ -283,7 +292,7 @@ def test_residual_ikt_failure_keeps_the_gaits_goal(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("mode", ["joint", "joint_absolute"])
 def test_joint_modes_clip_to_the_joint_range_on_both_sides(mode: str) -> None:
-    task = Locomotion(_config(action_mode=mode, use_imu=False))
+    task = Locomotion(_decoding_only(action_mode=mode))
     c = task.contract
     info, _, _ = task.reset(jax.random.PRNGKey(0))
     action = np.random.default_rng(6).uniform(-4.0, 4.0, c.action_size).astype(np.float32)

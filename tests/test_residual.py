@@ -109,8 +109,10 @@ def test_zero_residual_is_the_tripod_gait() -> None:
     """Treading in place (zero command), as the gait with stride 0 at the tread speed."""
     n = 2
     standing = dataclasses.replace(LocomotionConfig().command, zero_probability=1.0)
-    res = BatchLocomotion(n, _config(action_mode="residual", command=standing), seed=1)
-    ref = BatchLocomotion(n, _config(action_mode="joint_absolute", command=standing), seed=1)
+    # The decoding alone: the runtime rate-limits a policy's goals, not the thesis's gait's.
+    free = {"command": standing, "goal_rate_limit": False}
+    res = BatchLocomotion(n, _config(action_mode="residual", **free), seed=1)
+    ref = BatchLocomotion(n, _config(action_mode="joint_absolute", **free), seed=1)
     params = GaitParams(stride=0.0, foottip_speed=gait_np.COMMAND_TREAD_FOOTTIP_SPEED)
     policy = GaitPolicy(ref.task, params, n)
     res.reset()
@@ -120,10 +122,8 @@ def test_zero_residual_is_the_tripod_gait() -> None:
     worst = 0.0
     for _ in range(STEPS):
         action, state, _ = policy.act(obs["state"], state)
-        # The goals each simulator sends, both through the runtime's safety gate.
         goal = np.asarray(res._control_fn(res.info, zero))
-        sent = np.asarray(ref._control_fn(ref.info, action))
-        worst = max(worst, float(np.max(np.abs(goal - sent))))
+        worst = max(worst, float(np.max(np.abs(goal - action))))
         res.step(zero)
         obs = ref.step(action).obs
     assert worst < ATOL_GOAL_VS_GAIT
