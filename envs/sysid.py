@@ -277,7 +277,8 @@ def levenberg_marquardt(
         ``(z, iterations, trace)``.
 
     Raises:
-        FitError: not converged within ``max_iterations``, or no step lowers the cost.
+        FitError: not converged within ``max_iterations``, or no step lowers the cost while
+            the Gauss-Newton model still predicts a decrease of at least ``tolerance``.
     """
     lo, hi = _lower_upper(problem.params)
     z = np.clip(np.zeros(len(problem.params)), lo, hi)
@@ -294,6 +295,9 @@ def levenberg_marquardt(
         jac = _jacobian(problem, z, r, slope, config.fd_step)
         g = jac.T @ (r.reshape(-1) / NOISE) + z
         hess = jac.T @ jac + np.eye(z.size)
+        # What the undamped Gauss-Newton step would lower the cost by, as a share of it: the
+        # model's own measure of how far the optimum is.
+        predicted = float(g @ np.linalg.solve(hess, g)) / c
         while True:
             step = np.linalg.solve(hess + mu * np.diag(np.diag(hess)), -g)
             z_new = np.clip(z + step, lo, hi)
@@ -302,6 +306,15 @@ def levenberg_marquardt(
             if c_new < c:
                 break
             mu *= 4.0
+            if mu > 1e8 and predicted < config.tolerance:
+                # At the optimum within the tolerance, where the replay's cost is not smooth
+                # enough (contacts, the bus schedule's discrete instants) for a step to lower
+                # it: converged, not failed.
+                progress(
+                    f"sysid: iteration {it}: no step lowers the cost, and the model predicts at"
+                    f" most -{predicted:.1e}: converged"
+                )
+                return z, it - 1, trace
             if mu > 1e8:
                 raise FitError(
                     f"no step lowers the error after {it} iterations (RMS"

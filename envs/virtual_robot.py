@@ -177,12 +177,21 @@ class MujocoBackend(vb.ServoBackend):
         return bool(self._torque_on[index])
 
     def present(self, index: int) -> vb.PresentState:
-        """Simulated angle, velocity, load fraction, temperature and supply of servo ``index``."""
+        """Simulated angle, velocity, load fraction, temperature and supply of servo ``index``.
+
+        The angle is the one at the asking instant: the last physics step's, carried forward by
+        its velocity over the wall time not yet integrated (up to one timestep), as the
+        simulator interpolates its readings to the bus schedule's instants
+        (:func:`deploy.schedule.read_weights`). The last step's angle alone is on average half
+        a timestep (1 ms) old: with it, the residual policy's torso z std through the runtime
+        was 8 % above the simulator's, with the carried angle 1 % (docs/robot.md).
+        """
         d, idx = self.data, self.idx
         stall = self.servo.stall_torque * self.servo.voltage_scale
+        qd = float(d.qvel[idx.dof_adr[index]])
         return vb.PresentState(
-            position=float(d.qpos[idx.qpos_adr[index]]),
-            velocity=float(d.qvel[idx.dof_adr[index]]),
+            position=float(d.qpos[idx.qpos_adr[index]]) + qd * self._carry,
+            velocity=qd,
             load=float(np.clip(self._tau[index] / stall, -1.0, 1.0)),
             temperature=float(self._temp[index]),
             voltage=float(self.servo.voltage),

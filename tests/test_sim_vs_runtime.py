@@ -427,3 +427,32 @@ def test_simulator_and_runtime_see_the_same_regulating_errors(schedule: Schedule
     assert result.beyond[worst] <= OUTLIER_SHARE, f"servo {worst}: {result}"
     # ...and the runtime's errors are not the simulator's scaled up or down.
     assert abs(result.gain - 1.0) <= GAIN_TOLERANCE, str(result)
+
+
+CARRY_GAIN = 0.25
+"""The carried readings' error (norm over the 24 joints) against the angles midway between two
+physics steps, as a share of the last step's angles' (a first-order estimate: measured 0.05 just
+after a goal step, where the joints accelerate hardest)."""
+
+
+def test_a_reading_between_physics_steps_is_the_angle_at_that_instant() -> None:
+    """The virtual servos answer with the angle at the asking instant, not the last step's.
+
+    The simulator interpolates each reading to its schedule instant (``read_weights``); the
+    virtual robot carries the last step's angle forward by the joint's velocity over the time it
+    has not integrated yet. Checked against the state midway between two steps.
+    """
+    robots = [MujocoBackend(initial="home") for _ in range(2)]
+    for b in robots:
+        for i in range(spec.NUM_JOINTS):
+            b.set_torque_enable(i, True)
+            b.set_goal(i, b.goal(i) + (0.3 if i % 2 else -0.3), math.inf)  # swing every joint
+    ts = robots[0].timestep
+    robots[0].step(5.5 * ts)  # 5 steps integrated, half a step carried
+    robots[1].step(6.0 * ts)
+    q5 = np.array([robots[0].data.qpos[robots[0].idx.qpos_adr[i]] for i in range(spec.NUM_JOINTS)])
+    q6 = np.array([robots[1].data.qpos[robots[1].idx.qpos_adr[i]] for i in range(spec.NUM_JOINTS)])
+    midway = 0.5 * (q5 + q6)
+    read = np.array([robots[0].present(i).position for i in range(spec.NUM_JOINTS)])
+    assert np.count_nonzero(np.abs(q5 - midway) > 1e-4) >= spec.NUM_JOINTS // 2
+    assert np.linalg.norm(read - midway) <= CARRY_GAIN * np.linalg.norm(q5 - midway)

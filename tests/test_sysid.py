@@ -24,7 +24,7 @@ from deploy.runlog import LogError, check_motion, read_log
 from deploy.runtime import Runtime, RuntimeConfig
 from deploy.sysid import LIMIT_MARGIN, SysidController, SysidProfile
 from envs.servo import ServoCalibration, ServoParams, read_calibration
-from envs.sysid import FitError, SysidConfig, identify
+from envs.sysid import NOISE, FitError, Parameter, SysidConfig, identify, levenberg_marquardt
 from envs.sysid_report import report, write_json
 from envs.virtual_robot import MujocoBackend, VirtualRobot
 from hantr_rl import spec
@@ -54,6 +54,10 @@ HELDOUT_RATIO: Final = 0.8
 ``benchmarks/bench_sysid.py`` measures it (0.25 on 57 s logs); this 9 s log is recorded in real
 time in one process, and on a machine loaded by three other jobs its jitter gave 0.74
 (2026-12-15), so the test asks for a clear improvement, not the target."""
+LINEAR_FIT_TOLERANCE: Final = 1e-6
+"""Distance from a linear problem's least-squares optimum after two Levenberg-Marquardt steps,
+in prior standard deviations: the finite-difference Jacobian of a linear map is exact up to
+rounding, and the damping (1e-3, then a third of it) leaves about its square of the way."""
 
 
 def _write_log(path: Path, goals: np.ndarray, *, period: float = 0.02) -> None:
@@ -257,6 +261,59 @@ def test_a_fit_that_cannot_converge_raises(good_log: Path) -> None:
             SysidConfig(segment_seconds=1.0, max_iterations=1, heldout_every=0),
             progress=lambda s: None,
         )
+
+
+class _RefusingBowl:
+    """A linear least-squares problem whose trial steps fail from the ``refuse_from``-th on.
+
+    Residuals ``A (z - truth) + e`` [rad], ``e`` a fixed draw of the reading's noise; from
+    then on a single candidate (a trial step, not the Jacobian's batch) reads NaN, as a replay
+    that no step can improve. Duck-types the fit's problem: ``params``, ``delay_col``,
+    ``evaluate``.
+    """
+
+    def __init__(self, refuse_from: int) -> None:
+        self.params = [
+            Parameter(name, "-", nominal=0.0, prior=1.0, lower=-10.0, upper=10.0)
+            for name in ("a", "b")
+        ]
+        self.delay_col = None
+        rng = np.random.default_rng(3)
+        self.a = rng.normal(0.0, 20.0 * NOISE, (spec.NUM_JOINTS, 2))
+        self.e = rng.normal(0.0, NOISE, spec.NUM_JOINTS)
+        self.truth = np.array([0.8, -0.5])
+        self.refuse_from, self.trials = refuse_from, 0
+
+    def evaluate(self, zs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (C, 1, 24) [rad] of each candidate, and zero delay slopes."""
+        r = ((zs - self.truth) @ self.a.T + self.e)[:, None, :]
+        if len(zs) == 1:
+            self.trials += 1
+            if self.trials > self.refuse_from:
+                r = np.full_like(r, np.nan)
+        return r, np.zeros_like(r)
+
+    def optimum(self) -> np.ndarray:
+        """The minimiser of ``|r / NOISE|^2 + |z|^2``."""
+        a, e = self.a / NOISE, self.e / NOISE
+        return np.linalg.solve(a.T @ a + np.eye(2), a.T @ (a @ self.truth - e))
+
+
+def test_a_fit_that_stalls_at_its_optimum_has_converged() -> None:
+    # Two damped Gauss-Newton steps land on the optimum of a linear problem; every later trial
+    # is refused. Where the model predicts less than the tolerance to gain, that
+    # is convergence: the replay's cost is not smooth enough at the optimum for a step to lower
+    # it, and the fit used to raise there on the virtual robot's logs now and then.
+    problem = _RefusingBowl(refuse_from=3)
+    said: list[str] = []
+    z, iterations, _ = levenberg_marquardt(problem, SysidConfig(), said.append)
+    assert "no step lowers the cost" in said[-1] and "converged" in said[-1]
+    assert iterations == 2
+    assert z == pytest.approx(problem.optimum(), abs=LINEAR_FIT_TOLERANCE)
+
+    # Refused from the start, where the model still predicts most of the cost: a failure.
+    with pytest.raises(FitError, match="no step lowers"):
+        levenberg_marquardt(_RefusingBowl(refuse_from=1), SysidConfig(), lambda s: None)
 
 
 def test_the_runtime_and_the_sysid_cli_import_no_simulator() -> None:
