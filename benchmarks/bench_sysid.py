@@ -10,8 +10,12 @@
    values against the truth, the read latency recovered as the difference of the two fits'
    (each has the virtual robot's own offset), held-out RMS of nominal and fitted, fit time.
 
-Run: ``nice -n 5 .venv/bin/python benchmarks/bench_sysid.py [--seconds 60] [--skip-mjx]``. A
-script that prints figures, not a test.
+With ``--ground`` the logs are walks instead: ``hantr-deploy --gait tripod --command 0.15,0,0``
+for ``--seconds`` on the virtual robot free on its flat floor, fitted with the torso free
+(:class:`envs.replay.GroundReplay`).
+
+Run: ``nice -n 5 .venv/bin/python benchmarks/bench_sysid.py [--seconds 60] [--skip-mjx]
+[--ground]``. A script that prints figures, not a test.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 
@@ -109,9 +114,14 @@ def _realtime() -> None:
         pass
 
 
-def record(directory: Path, seconds: float, hidden: bool) -> Path:
-    """A --sysid log through hantr-deploy over the pty of a virtual robot process."""
-    cmd = [sys.executable, "-m", "envs.virtual_robot", "--stand", "--initial", "home"]
+WALK_COMMAND: Final = "0.15,0,0"
+"""The walk of ``--ground``: the tripod gait's command [m/s, m/s, rad/s]."""
+
+
+def record(directory: Path, seconds: float, hidden: bool, ground: bool = False) -> Path:
+    """A --sysid log (or with ``ground`` a walk) through hantr-deploy over a virtual robot's pty."""
+    cmd = [sys.executable, "-m", "envs.virtual_robot"]
+    cmd += ["--initial", "sit"] if ground else ["--stand", "--initial", "home"]
     if hidden:
         truth = directory / "truth.json"
         truth.write_text(
@@ -130,7 +140,8 @@ def record(directory: Path, seconds: float, hidden: bool) -> Path:
     try:
         port = robot.stdout.readline().strip()
         log = directory / "sysid.csv"
-        deploy = [sys.executable, "-m", "deploy.cli", "--port", port, "--sysid", "--log", str(log)]
+        deploy = [sys.executable, "-m", "deploy.cli", "--port", port, "--log", str(log)]
+        deploy += ["--gait", "tripod", "--command", WALK_COMMAND] if ground else ["--sysid"]
         subprocess.run(
             [*deploy, "--duration", str(seconds)],
             check=True,
@@ -150,6 +161,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--skip-mjx", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--ground", action="store_true", help="walking logs, torso free on the floor")
     args = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     if not args.skip_mjx:
@@ -160,9 +172,10 @@ def main() -> int:
             name = "hidden" if hidden else "nominal"
             d = Path(tmp) / name
             d.mkdir()
-            print(f"recording {args.seconds:g} s with the {name} servos ...")
-            log = read_log(record(d, args.seconds, hidden))
-            cfg = SysidConfig(nthread=args.threads)
+            what = "walking" if args.ground else "the sysid routine"
+            print(f"recording {args.seconds:g} s of {what} with the {name} servos ...")
+            log = read_log(record(d, args.seconds, hidden, args.ground))
+            cfg = SysidConfig(nthread=args.threads, ground=args.ground)
             fit = identify([log], cfg, progress=lambda s: print("  " + s, flush=True))
             fits[name] = fit
             print(f"{name}: fit in {fit.seconds:.0f} s, {fit.iterations} iterations")

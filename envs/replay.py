@@ -1,4 +1,4 @@
-"""A robot's log replayed in the simulator: HAntR on its stand, many candidate servos at once.
+"""A robot's log replayed in the simulator, on a stand or on the floor, for many servos at once.
 
 The servo identification (:mod:`envs.sysid`) asks one question many times: *had the servos
 these parameters, what positions would the robot have read?* :class:`StandReplay` answers it for
@@ -19,6 +19,13 @@ trajectory's slope).
 
 Segments of one length run in lockstep; the torso is welded to its stand
 (``ModelOptions.stand``), so nothing but the legs moves and segments are independent.
+
+A walking log (:class:`GroundReplay`) cannot be cut like that: the torso is free on the floor, and
+its pose and velocity at a segment's start are not in the log. It is replayed whole, one
+simulation per log, from the state every ``hantr-deploy`` log starts in: the robot sitting on
+the floor (the ``sit`` keyframe, the logged joint angles, at rest), with contacts; the segments
+then only choose which rows are compared. The sit at the end is not compared (the torso lands on
+the floor, the least faithful contact of the model).
 
 Lives in ``envs/`` because it imports mujoco.
 """
@@ -42,6 +49,11 @@ from hantr_rl import spec
 
 MAX_READ_DELAY: Final = 0.015
 """Largest read delay a replay is simulated far enough for [s]."""
+SIT_TOLERANCE: Final = 0.15
+"""Largest difference of a walking log's first reading from the ``sit`` keyframe's joint angles
+[rad]: a log that starts elsewhere has a torso state the replay cannot know."""
+UNCOMPARED_ON_GROUND: Final = ("sit",)
+"""Phases of a walking log that are replayed but not compared (see the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -89,9 +101,10 @@ def log_timing(log: RunLog, schedule: BusSchedule) -> LogTiming:
     return LogTiming(write=write, sample=sample)
 
 
-def usable_rows(log: RunLog, timing: LogTiming) -> np.ndarray:
-    """Rows whose every servo answered and was sampled (N,) bool."""
+def usable_rows(log: RunLog, timing: LogTiming, skip_phases: Sequence[str] = ()) -> np.ndarray:
+    """Rows whose every servo answered and was sampled, outside ``skip_phases`` (N,) bool."""
     ok = np.all(np.isfinite(log.present), axis=1) & (log.fresh >= spec.NUM_JOINTS)
+    ok &= ~np.isin(log.phase, list(skip_phases))
     return ok & np.all(np.isfinite(timing.sample), axis=1)
 
 
@@ -119,14 +132,16 @@ def plan_segments(
     *,
     seconds: float,
     burn_in: float,
+    skip_phases: Sequence[str] = (),
 ) -> list[Segment]:
     """Cut every log's runs of usable rows into segments of about ``seconds`` [s].
 
-    Runs shorter than a segment are dropped; ``burn_in`` [s] of each is not compared.
+    Runs shorter than a segment are dropped; ``burn_in`` [s] of each is not compared; rows of
+    ``skip_phases`` are not usable.
     """
     out = []
     for j, (log, timing) in enumerate(zip(logs, timings, strict=True)):
-        ok = usable_rows(log, timing)
+        ok = usable_rows(log, timing, skip_phases)
         ok[0] = False  # the first row has no row before it to estimate the velocity from
         rows = max(2, int(round(seconds / log.period)))
         skip = int(round(burn_in / log.period))
@@ -196,6 +211,9 @@ class StandReplay:
         **model_options: more :class:`envs.hantr_model.ModelOptions` (payload, timestep...).
     """
 
+    keyframe: str = hantr_model.KEY_HOME
+    """Where the joints' and torso's state not taken from the log comes from."""
+
     def __init__(
         self,
         logs: Sequence[RunLog],
@@ -207,19 +225,24 @@ class StandReplay:
     ) -> None:
         if not segments:
             raise ValueError("no segments to replay")
-        self.model = hantr_model.make_mj_model(stand=True, **model_options)
-        # Nothing touches the legs on the stand and the replay reads no sensor.
-        self.model.opt.disableflags |= int(
-            mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_SENSOR
-        )
+        self.model = self._make_model(**model_options)
         self.idx = hantr_model.model_indices(self.model)
         self.dt = float(self.model.opt.timestep)
         self.nthread = nthread
         self.segments = tuple(segments)
-        key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, hantr_model.KEY_HOME)
+        key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, self.keyframe)
         self._qpos0 = np.array(self.model.key_qpos[key])
         self._batches: dict[int, mujoco.batch.Batch] = {}
         self._prepare(logs, timings)
+
+    @staticmethod
+    def _make_model(**model_options: object) -> mujoco.MjModel:
+        model = hantr_model.make_mj_model(stand=True, **model_options)
+        # Nothing touches the legs on the stand and the replay reads no sensor.
+        model.opt.disableflags |= int(
+            mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_SENSOR
+        )
+        return model
 
     def _prepare(self, logs: Sequence[RunLog], timings: Sequence[LogTiming]) -> None:
         """Per segment: start time, initial state, the goal of every step, the sample grid."""
@@ -255,6 +278,7 @@ class StandReplay:
         self._goals = goals
         self._sample = np.concatenate(sample)  # (M, 24) [s] from the segment's start
         self._owner = np.concatenate(owner)  # (M,)
+        self._sim = self._owner  # each segment is its own simulation
         self.logged = np.concatenate(logged)  # (M, 24) [rad]
 
     @property
@@ -273,8 +297,8 @@ class StandReplay:
         return self._batches[n]
 
     def trajectories(self, candidates: Sequence[Candidate]) -> np.ndarray:
-        """Joint angles at every physics step, (C, S, steps, 24) [rad]."""
-        c, s = len(candidates), len(self.segments)
+        """Joint angles at every physics step, (C, S, steps, 24) [rad]; S simulations."""
+        c, s = len(candidates), len(self._q0)  # s: simulations
         batch = self._batch(c * s)
         idx = self.idx
         dofs = np.asarray(idx.dof_adr)
@@ -312,7 +336,7 @@ class StandReplay:
         lo = np.floor(pos).astype(np.int64)
         w = pos - lo
         c = np.arange(len(candidates))[:, None, None]
-        seg = self._owner[None, :, None]
+        seg = self._sim[None, :, None]
         servo = np.arange(spec.NUM_JOINTS)[None, None, :]
         a, b = traj[c, seg, lo, servo], traj[c, seg, lo + 1, servo]
         return Replayed(
@@ -321,3 +345,69 @@ class StandReplay:
             logged=self.logged,
             segment_of=self._owner,
         )
+
+
+class GroundReplay(StandReplay):
+    """Replays walking logs whole, the torso free on the flat floor, from sitting.
+
+    The interface is :class:`StandReplay`'s; the ``segments`` (planned with
+    ``skip_phases=UNCOMPARED_ON_GROUND``) only choose the compared rows, and each log that holds
+    one is one simulation from its first row (see the module docstring).
+
+    Raises:
+        ValueError: no segments, or a log whose first reading is not the robot sitting.
+    """
+
+    keyframe = hantr_model.KEY_SIT
+
+    @staticmethod
+    def _make_model(**model_options: object) -> mujoco.MjModel:
+        model = hantr_model.make_mj_model(**model_options)
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)  # read none
+        return model
+
+    def _prepare(self, logs: Sequence[RunLog], timings: Sequence[LogTiming]) -> None:
+        """Per log: its start, the sit state, the goal of every step, the compared rows."""
+        dt, segs = self.dt, self.segments
+        sit = self._qpos0[np.asarray(self.idx.qpos_adr)]
+        sims = sorted({s.log for s in segs})
+        for j in sims:
+            off = np.max(np.abs(logs[j].present[0] - sit))
+            if not off <= SIT_TOLERANCE:
+                raise ValueError(
+                    f"{logs[j].path}: its first reading is {off:.2f} rad from sitting: a walking"
+                    " log is replayed from the robot sitting on the floor, where hantr-deploy's"
+                    " logs start; log from the start of a run (or replay it on the stand)"
+                )
+        last = {j: max(s.last for s in segs if s.log == j) for j in sims}
+        self._start = np.array([float(np.min(timings[j].sample[0])) for j in sims])
+        self._q0 = np.array([logs[j].present[0] for j in sims])
+        self._qd0 = np.zeros_like(self._q0)  # sitting still
+        spans = [
+            float(np.max(timings[j].sample[last[j]])) + MAX_READ_DELAY - t0
+            for j, t0 in zip(sims, self._start, strict=True)
+        ]
+        self.steps = int(np.ceil(max(spans) / dt)) + 1
+        grid = self._start[:, None] + dt * np.arange(self.steps)[None, :]  # (L, steps) [s]
+        goals = np.empty((self.steps, len(sims), spec.NUM_JOINTS))
+        for n, j in enumerate(sims):
+            log, tm = logs[j], timings[j]
+            # Before the first write the robot holds the first goal (the pose it sits in).
+            rows = np.concatenate([[0], np.arange(last[j] + 1)])
+            for i in spec.SERVO_IDS:
+                written = np.searchsorted(tm.write[rows[1:], i], grid[n] + 0.5 * dt, "right")
+                goals[:, n, i] = log.goal[rows[written], i]
+        self._goals = goals
+        sim_of = {j: n for n, j in enumerate(sims)}
+        sample, logged, owner, sim = [], [], [], []
+        for k, s in enumerate(segs):
+            log, tm, cmp = logs[s.log], timings[s.log], s.compared
+            rows = len(log.t[cmp])
+            sample.append(tm.sample[cmp] - self._start[sim_of[s.log]])
+            logged.append(log.present[cmp])
+            owner.append(np.full(rows, k))
+            sim.append(np.full(rows, sim_of[s.log]))
+        self._sample = np.concatenate(sample)  # (M, 24) [s] from the simulation's start
+        self._owner = np.concatenate(owner)  # (M,) segment
+        self._sim = np.concatenate(sim)  # (M,) simulation
+        self.logged = np.concatenate(logged)  # (M, 24) [rad]

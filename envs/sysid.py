@@ -36,7 +36,9 @@ from deploy.schedule import BusSchedule
 from envs import hantr_model
 from envs.replay import (
     MAX_READ_DELAY,
+    UNCOMPARED_ON_GROUND,
     Candidate,
+    GroundReplay,
     LogTiming,
     StandReplay,
     log_timing,
@@ -124,7 +126,10 @@ class SysidConfig:
             ``torque-speed`` (the logged voltage; fit stall torque and no-load speed).
         group_scales: also fit a stall-torque scale per joint group.
         fixed: parameter names held at their nominal values.
-        segment_seconds: length of a replayed segment [s].
+        ground: the logs were walked with the torso free on flat ground, from sitting (any
+            ``hantr-deploy`` run's log): each is replayed whole on the floor
+            (:class:`envs.replay.GroundReplay`); otherwise the torso was on a stand.
+        segment_seconds: length of a replayed segment [s]; on the ground, of a compared one.
         burn_in: start of each segment not compared [s].
         heldout_every: every n-th segment is held out of the fit (0: none).
         max_iterations: Levenberg-Marquardt iterations before giving up.
@@ -138,6 +143,7 @@ class SysidConfig:
     strength: Literal["voltage", "torque-speed"] = "voltage"
     group_scales: bool = False
     fixed: tuple[str, ...] = ()
+    ground: bool = False
     segment_seconds: float = 3.0
     burn_in: float = 0.3
     heldout_every: int = 4
@@ -205,6 +211,7 @@ class _Problem:
     """The fit as residuals of candidate vectors ``z`` (prior standard deviations)."""
 
     def __init__(self, replay: StandReplay, params: list[Parameter], base: ServoParams) -> None:
+        """``replay``: a :class:`StandReplay` or a :class:`GroundReplay`."""
         self.replay, self.params, self.base = replay, params, base
         self.names = [p.name for p in params]
         self.delay_col = self.names.index("read_delay") if "read_delay" in self.names else None
@@ -405,7 +412,10 @@ def identify(
     period = float(np.median([log.period for log in logs]))
     schedule = schedule_for(config.bus_schedule, period, bulk_read=config.bulk_read)
     timings = [log_timing(log, schedule) for log in logs]
-    segments = plan_segments(logs, timings, seconds=config.segment_seconds, burn_in=config.burn_in)
+    skip = UNCOMPARED_ON_GROUND if config.ground else ()
+    segments = plan_segments(
+        logs, timings, seconds=config.segment_seconds, burn_in=config.burn_in, skip_phases=skip
+    )
     every = config.heldout_every
     held = [s for k, s in enumerate(segments) if every and k % every == every - 1]
     fitted = [s for s in segments if s not in held]
@@ -424,11 +434,13 @@ def identify(
         notes.append(f"supply voltage {base.voltage:.1f} V from the logs")
     params = config.parameters()
     progress(
-        f"sysid: {len(logs)} log(s), {sum(log.duration for log in logs):.1f} s; {len(fitted)}"
+        f"sysid: {len(logs)} log(s) {'walked on the floor' if config.ground else 'on a stand'},"
+        f" {sum(log.duration for log in logs):.1f} s; {len(fitted)}"
         f" segments fitted, {len(held)} held out; fitting {', '.join(p.name for p in params)}"
     )
+    replay = GroundReplay if config.ground else StandReplay
     problem = _Problem(
-        StandReplay(logs, timings, fitted, nthread=config.nthread, **model_options), params, base
+        replay(logs, timings, fitted, nthread=config.nthread, **model_options), params, base
     )
     z, iterations, trace = levenberg_marquardt(problem, config, progress)
     cov = _covariance(problem, z, config)
@@ -445,7 +457,7 @@ def identify(
     traces = None
     if held:
         check = _Problem(
-            StandReplay(logs, timings, held, nthread=config.nthread, **model_options),
+            replay(logs, timings, held, nthread=config.nthread, **model_options),
             params,
             base,
         )

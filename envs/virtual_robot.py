@@ -46,7 +46,13 @@ from deploy import virtual_imu as vi
 from deploy import xbus
 from deploy.imu import quaternion_to_matrix
 from envs import hantr_model, terrain
-from envs.servo import DEFAULT_SERVO, ServoParams, read_calibration, servo_torque
+from envs.servo import (
+    DEFAULT_SERVO,
+    ServoCalibration,
+    ServoParams,
+    read_calibration,
+    servo_torque,
+)
 from hantr_rl import spec
 
 MAX_LAG: Final = 0.25
@@ -296,6 +302,32 @@ class MujocoAttitude:
         return vi.Attitude(quaternion_to_matrix(q / np.linalg.norm(q)), gyro, acc)
 
 
+def calibrated_servos(cal: ServoCalibration) -> tuple[dict[str, Any], float]:
+    """What a servo calibration sets on the virtual robot.
+
+    Returns:
+        :class:`MujocoBackend`'s servo keywords (``servo``, ``joint_frictionloss``,
+        ``joint_damping``) and the servos' extra read latency [s]: the calibration's read
+        delay, which the simulator applies too, so the virtual robot is the same robot on both
+        counts (its jitter is not modelled).
+
+    Raises:
+        ValueError: a negative read delay (a virtual servo cannot sample before the read
+            arrives).
+    """
+    if cal.read_delay < 0:
+        raise ValueError(
+            f"read_delay {cal.read_delay * 1e3:.2f} ms is negative, and a virtual servo cannot"
+            " sample before the read arrives; set it to 0 or more"
+        )
+    servo = dict(
+        servo=cal.servo_params(),
+        joint_frictionloss=cal.joint_frictionloss,
+        joint_damping=cal.joint_damping,
+    )
+    return servo, cal.read_delay
+
+
 def build_parser() -> Any:
     """The CLI's parser: the virtual bus's options plus the simulation's."""
     ap = vb.build_parser()
@@ -314,8 +346,9 @@ def build_parser() -> Any:
         "--servo-json",
         type=Path,
         default=None,
-        help="servos and joint friction from a calibration file (python -m training.sysid's"
-        " format) instead of the datasheet's: e.g. the hidden truth of a sysid test",
+        help="servos, joint friction and read delay from a calibration file (python -m"
+        " training.sysid's format) instead of the datasheet's: e.g. the hidden truth of a sysid"
+        " test; its read delay adds to --read-latency-ms (its jitter is not modelled)",
     )
     ap.add_argument(
         "--read-latency-ms",
@@ -336,19 +369,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.read_latency_ms >= 0:
         ap.error(f"--read-latency-ms must be >= 0, got {args.read_latency_ms}")
     servo: dict[str, Any] = {}
+    read_latency = args.read_latency_ms * 1e-3
     if args.servo_json is not None:
         try:
-            cal = read_calibration(args.servo_json)
+            servo, delay = calibrated_servos(read_calibration(args.servo_json))
         except ValueError as exc:
-            ap.error(str(exc))
-        servo = dict(
-            servo=cal.servo_params(),
-            joint_frictionloss=cal.joint_frictionloss,
-            joint_damping=cal.joint_damping,
-        )
+            ap.error(f"--servo-json {args.servo_json}: {exc}")
+        read_latency += delay
     robot = VirtualRobot(
         MujocoBackend(initial=args.initial, terrain=args.terrain, stand=args.stand, **servo),
-        read_latency=args.read_latency_ms * 1e-3,
+        read_latency=read_latency,
         imu=args.imu,
         bulk_read=not args.no_bulk_read,
         baud=args.baud,

@@ -2,7 +2,7 @@
 
     python -m experiments.compare [--bundle runs/<run>/bundle] [--seeds 32] [--seconds 20]
         [--speeds 0.1,0.2,0.3] [--terrains flat,rough_low,rough_high,slope,steps]
-        [--out out/experiments/compare]
+        [--servo-params servo.json] [--only learned,learned_gait] [--out out/experiments/compare]
 
 runs, in batch on the CPU backend (:class:`envs.batch_env.BatchLocomotion`), every controller on
 every terrain at every commanded forward speed over ``--seeds`` randomised robots (friction,
@@ -35,6 +35,10 @@ gaits' foottip speed is set so that their nominal support speed equals the comma
 (:meth:`hantr_rl.gait.GaitParams.for_body_speed`).
 Metrics are taken after a ``--warmup`` (the robot drops onto its feet and starts its gait) and
 up to the first fall; a fall counts in ``falls`` and ends that episode's other metrics.
+
+With ``--servo-params`` the robots are randomised about a servo calibration (``python -m
+training.sysid``'s ``servo.json``, :attr:`envs.locomotion.LocomotionConfig.servo_params`) instead
+of the datasheet's servo: the benchmark on the robot a log was fitted to.
 """
 
 from __future__ import annotations
@@ -423,6 +427,17 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--terrains", type=_terrains, default=list(TERRAINS))
     ap.add_argument("--seed", type=int, default=0, help="seed of the robots' randomisation")
     ap.add_argument("--nthread", type=int, default=0, help="mujoco.batch threads (0: all)")
+    ap.add_argument(
+        "--servo-params",
+        help="randomise the robots about this servo calibration (python -m training.sysid's"
+        " servo.json) instead of the datasheet's servo",
+    )
+    ap.add_argument(
+        "--only",
+        type=lambda text: text.split(","),
+        help="comma-separated controllers to run (default: all; the same seeds give every"
+        " controller the same robots, so rows of separate runs compare)",
+    )
     ap.add_argument("--out", help="output folder (default out/experiments/compare)")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = ap.parse_args(argv)
@@ -430,6 +445,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error("--seeds must be >= 2 for a confidence interval")
     if not args.seconds > args.warmup >= 0:
         ap.error("need --seconds > --warmup >= 0")
+    if args.servo_params is not None:
+        try:
+            LocomotionConfig(servo_params=args.servo_params)  # reads and checks the file
+        except ValueError as exc:
+            ap.error(f"--servo-params: {exc}")
     args.command_line = "python -m experiments.compare " + " ".join(argv)
     return args
 
@@ -460,13 +480,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         controllers.insert(0, learned)
         if learned.contract.action_mode == "residual":
             controllers.insert(1, ZeroResidualController(args.bundle))
+    if args.only:
+        names = [c.name for c in controllers]
+        unknown = sorted(set(args.only) - set(names))
+        if unknown:
+            print(
+                f"--only {','.join(unknown)}: not a controller of this run; it has"
+                f" {', '.join(names)} (learned and learned_gait need --bundle, tripod_learned_det"
+                " --detector, tripod_learned_thr --thresholds)",
+                file=sys.stderr,
+            )
+            return 2
+        controllers = [c for c in controllers if c.name in args.only]
     rows: list[Row] = []
     traces: dict[tuple[str, str], Trace] = {}
     plan = []
     not_run: dict[tuple[str, float], str] = {}  # (controller, speed) -> why
     for terrain in args.terrains:
         base = LocomotionConfig(
-            init_yaw=0.0, command=CommandConfig(resample_time=1e4), **TERRAINS[terrain]
+            init_yaw=0.0,
+            command=CommandConfig(resample_time=1e4),
+            servo_params=args.servo_params,
+            **TERRAINS[terrain],
         )
         for ctrl in controllers:
             walkable = []

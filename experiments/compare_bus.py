@@ -1,7 +1,8 @@
 """The benchmark's subset through the robot's runtime on the virtual bus: what survives the wire.
 
     python -m experiments.compare_bus [--bundle runs/<run>/bundle] [--repeats 3] [--seconds 10]
-        [--speed 0.15] [--only learned,tripod] [--in-process] [--out out/experiments/compare_bus]
+        [--speed 0.15] [--only learned,tripod] [--servo-params servo.json] [--in-process]
+        [--out out/experiments/compare_bus]
 
 For each controller (the tripod gait with Table 6 thresholds, the non-adaptive gait and, with
 ``--bundle``, the learned policy) it runs, ``--repeats`` times:
@@ -23,6 +24,13 @@ and writes a Markdown table and CSV of forward speed, the standard deviation of 
 feet, which the bus side does not log), falls and
 the runtime's own figures (compute per cycle, longest cycle, overruns, holds, failed reads) side
 by side. Runs are in real time: expect ``controllers x repeats x (seconds + 6)`` seconds.
+
+With ``--servo-params`` the robot on both sides has that calibration's servos instead of the
+datasheet's (:class:`envs.servo.ServoCalibration`, ``python -m training.sysid``'s format): the
+virtual robot's (``python -m envs.virtual_robot --servo-json``, its read delay as the servos'
+extra read latency) and the batch simulator's (``LocomotionConfig.servo_params``). A policy
+trained on a fitted calibration can so be walked on the robot whose log it was fitted to,
+beside one trained on the datasheet's servos.
 """
 
 from __future__ import annotations
@@ -51,7 +59,8 @@ from deploy.controllers import TripodGaitController
 from deploy.runtime import Runtime, RuntimeConfig
 from envs import batch_controllers
 from envs.locomotion import CommandConfig, LocomotionConfig, RandomizationConfig
-from envs.virtual_robot import MujocoBackend, VirtualRobot
+from envs.servo import read_calibration
+from envs.virtual_robot import MujocoBackend, VirtualRobot, calibrated_servos
 from experiments import _report, compare
 from hantr_rl import metrics
 
@@ -123,15 +132,26 @@ def _controller(name: str, speed: float, period: float, bundle: Any, imu: Any) -
 
 
 def run_on_bus(
-    name: str, speed: float, seconds: float, bundle: Any = None, *, in_process: bool = False
+    name: str,
+    speed: float,
+    seconds: float,
+    bundle: Any = None,
+    *,
+    in_process: bool = False,
+    servo_json: Path | None = None,
 ) -> BusRun:
     """Run controller ``name`` through the runtime on a fresh virtual robot for ``seconds``.
 
-    The virtual robot runs in its own process unless ``in_process``.
+    The virtual robot runs in its own process unless ``in_process``; its servos are those of
+    the calibration file ``servo_json`` (the datasheet's if None).
     """
     if not in_process:
-        return _run_on_robot_process(name, speed, seconds, bundle)
-    robot = VirtualRobot(MujocoBackend(initial="sit"))
+        return _run_on_robot_process(name, speed, seconds, bundle, servo_json)
+    servo: dict[str, Any] = {}
+    read_latency = 0.0
+    if servo_json is not None:
+        servo, read_latency = calibrated_servos(read_calibration(servo_json))
+    robot = VirtualRobot(MujocoBackend(initial="sit", **servo), read_latency=read_latency)
     path = robot.start()
     period = bundle.contract.control_period if name == "learned" else 0.02
     cfg = RuntimeConfig(rate=1.0 / period, command=(speed, 0.0, 0.0))
@@ -179,7 +199,9 @@ def _quiet(_line: str) -> None:
     """Status lines of the runtime, not wanted in the report."""
 
 
-def _run_on_robot_process(name: str, speed: float, seconds: float, bundle: Any) -> BusRun:
+def _run_on_robot_process(
+    name: str, speed: float, seconds: float, bundle: Any, servo_json: Path | None
+) -> BusRun:
     """:func:`run_on_bus` with ``python -m envs.virtual_robot`` in a child process."""
     from deploy.imu import Mti
 
@@ -190,6 +212,7 @@ def _run_on_robot_process(name: str, speed: float, seconds: float, bundle: Any) 
         pose_log = Path(tmp) / "pose.csv"
         cmd = [sys.executable, "-m", "envs.virtual_robot", "--initial", "sit"]
         cmd += ["--pose-log", str(pose_log)] + (["--imu"] if needs_imu else [])
+        cmd += ["--servo-json", str(servo_json)] if servo_json is not None else []
         child = subprocess.Popen(
             cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=_ROOT
         )
@@ -249,15 +272,25 @@ def bus_metrics(run: BusRun, warmup: float) -> dict[str, float]:
     }
 
 
-def sim_metrics(name: str, speed: float, seconds: float, warmup: float, bundle: Any, n: int):
+def sim_metrics(
+    name: str,
+    speed: float,
+    seconds: float,
+    warmup: float,
+    bundle: Any,
+    n: int,
+    servo_json: Path | None = None,
+):
     """The same controller on the batch simulator, nominal robot: per-episode metrics.
 
-    ``height_std`` is the torso's world z, as the bus side measures it.
+    ``height_std`` is the torso's world z, as the bus side measures it. The robot's servos are
+    those of the calibration file ``servo_json`` (the datasheet's if None).
     """
     base = LocomotionConfig(
         init_yaw=0.0,
         command=CommandConfig(resample_time=1e4),
         randomization=RandomizationConfig(enabled=False),
+        servo_params=None if servo_json is None else str(servo_json),
     )
     ctrl = batch_controllers.LearnedController(bundle.path) if name == "learned" else None
     ctrl = ctrl or batch_controllers.GaitController(name)
@@ -299,11 +332,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="run the virtual robot in this process, as before (its threads take the loop's CPU)",
     )
+    ap.add_argument(
+        "--servo-params",
+        type=Path,
+        help="the robot's servos on both sides, from a calibration (python -m training.sysid's"
+        " format; default: the datasheet's)",
+    )
     ap.add_argument("--out", help="output folder (default out/experiments/compare_bus)")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = ap.parse_args(argv)
     if args.repeats < 1 or not args.seconds > args.warmup >= 0 or not args.speed > 0:
         ap.error("need --repeats >= 1, --seconds > --warmup >= 0 and --speed > 0")
+    if args.servo_params is not None:
+        try:  # before any run, as the virtual robot would refuse it
+            calibrated_servos(read_calibration(args.servo_params))
+        except ValueError as exc:
+            ap.error(f"--servo-params {args.servo_params}: {exc}")
     bundle = None
     names = ["tripod", "non_adaptive"]
     if args.bundle:
@@ -319,9 +363,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = _report.out_dir("compare_bus", args.out)
     rows, csv_rows = [], []
     for name in names:
-        sim = sim_metrics(name, args.speed, args.seconds, args.warmup, bundle, args.repeats)
+        sim = sim_metrics(
+            name, args.speed, args.seconds, args.warmup, bundle, args.repeats, args.servo_params
+        )
         runs = [
-            run_on_bus(name, args.speed, args.seconds, bundle, in_process=args.in_process)
+            run_on_bus(
+                name,
+                args.speed,
+                args.seconds,
+                bundle,
+                in_process=args.in_process,
+                servo_json=args.servo_params,
+            )
             for _ in range(args.repeats)
         ]
         bus = [bus_metrics(r, args.warmup) for r in runs]
@@ -368,7 +421,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"`python -m experiments.compare_bus {' '.join(argv)}`: {args.repeats} runs of "
         f"{args.seconds:g} s per controller at {args.speed:g} m/s forward, metrics after "
         f"{args.warmup:g} s. *sim*: the batch simulator, nominal robot (mean of {args.repeats} "
-        "seeds); *bus*: the robot's runtime over Protocol 1.0 on the MuJoCo virtual robot "
+        f"seeds; servos: {args.servo_params or 'the datasheet'}); *bus*: the robot's runtime "
+        "over Protocol 1.0 on the MuJoCo virtual robot "
         "(mean of the runs). Compute: the runtime's controller and safety time per cycle; "
         "period: the loop's mean control period (the contract's, unless cycles overran: the "
         "gait and the policy advance once a cycle, so a longer period walks slower); "

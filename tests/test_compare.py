@@ -41,6 +41,23 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def test_one_controller_alone_walks_the_same_robots(report: Path, tmp_path: Path) -> None:
+    argv = ["--seeds", "2", "--seconds", "0.8", "--warmup", "0.2", "--speeds", str(SPEED)]
+    argv += ["--terrains", "flat", "--out", str(tmp_path), "--nthread", "1"]
+    assert compare.main([*argv, "--only", "non_adaptive"]) == 0
+    alone, together = (
+        {(r["controller"], r["metric"]): r["mean"] for r in _rows(d)} for d in (tmp_path, report)
+    )
+    assert {c for c, _ in alone} == {"non_adaptive"}
+    assert alone == {k: v for k, v in together.items() if k[0] == "non_adaptive"}
+    assert compare.main([*argv, "--only", "learned"]) == 2  # no --bundle: no such controller
+
+
+def _rows(out: Path) -> list[dict[str, str]]:
+    with open(out / "results.csv") as f:
+        return list(csv.DictReader(f))
+
+
 def test_report_files_and_rows(report: Path) -> None:
     names = {p.name for p in report.iterdir()}
     assert {"results.md", "results.csv", "torso_height.png", "compare_speed.png"} <= names

@@ -10,6 +10,7 @@ latency), and fits it. The full-size measurement (60 s logs, every parameter) is
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -19,14 +20,23 @@ import numpy as np
 import pytest
 
 from deploy.bus import Bus
+from deploy.controllers import TripodGaitController
 from deploy.csvlog import CsvLog
 from deploy.runlog import LogError, check_motion, read_log
 from deploy.runtime import Runtime, RuntimeConfig
 from deploy.sysid import LIMIT_MARGIN, SysidController, SysidProfile
 from envs.servo import ServoCalibration, ServoParams, read_calibration
-from envs.sysid import NOISE, FitError, Parameter, SysidConfig, identify, levenberg_marquardt
+from envs.sysid import (
+    NOISE,
+    Fit,
+    FitError,
+    Parameter,
+    SysidConfig,
+    identify,
+    levenberg_marquardt,
+)
 from envs.sysid_report import report, write_json
-from envs.virtual_robot import MujocoBackend, VirtualRobot
+from envs.virtual_robot import MujocoBackend, VirtualRobot, calibrated_servos
 from hantr_rl import spec
 from training import sysid as cli
 
@@ -54,6 +64,10 @@ HELDOUT_RATIO: Final = 0.8
 ``benchmarks/bench_sysid.py`` measures it (0.25 on 57 s logs); this 9 s log is recorded in real
 time in one process, and on a machine loaded by three other jobs its jitter gave 0.74
 (2026-12-15), so the test asks for a clear improvement, not the target."""
+WALK: Final = (0.15, 0.0, 0.0)
+"""The tripod gait's command in the walking log [m/s, m/s, rad/s]."""
+WALK_SECONDS: Final = 5.0
+"""Walking time of that log [s]: with the 1 s ramp from sitting, 6 s compared."""
 LINEAR_FIT_TOLERANCE: Final = 1e-6
 """Distance from a linear problem's least-squares optimum after two Levenberg-Marquardt steps,
 in prior standard deviations: the finite-difference Jacobian of a linear map is exact up to
@@ -200,18 +214,65 @@ def test_a_calibration_round_trips_and_trains(tmp_path: Path) -> None:
     assert (lo + hi) / 2 == pytest.approx(0.003) and hi - lo == pytest.approx(np.ptp(r.read_delay))
 
 
+def _calibration_file(path: Path, cal: ServoCalibration) -> Path:
+    doc = {"format": "hantr-servo-calibration", "format_version": 1, "calibration": cal.to_json()}
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_a_calibration_is_the_virtual_robots_servos_and_read_delay(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from envs import virtual_robot
+    from experiments import compare, compare_bus
+
+    cal = dataclasses.replace(TRUTH, read_delay=TRUTH_LATENCY)
+    servo, latency = calibrated_servos(cal)
+    assert latency == TRUTH_LATENCY
+    backend = MujocoBackend(initial="home", stand=True, **servo)
+    dof = backend.idx.dof_adr[0]
+    assert backend.model.dof_frictionloss[dof] == pytest.approx(TRUTH.joint_frictionloss)
+    assert backend.model.dof_damping[dof] == pytest.approx(TRUTH.joint_damping)
+
+    # A negative delay cannot be served, and every CLI that would serve it says so at once.
+    bad = _calibration_file(tmp_path / "early.json", dataclasses.replace(cal, read_delay=-0.001))
+    with pytest.raises(ValueError, match="negative"):
+        calibrated_servos(read_calibration(bad))
+    for main, flag in ((virtual_robot.main, "--servo-json"), (compare_bus.main, "--servo-params")):
+        with pytest.raises(SystemExit) as exc:
+            main([flag, str(bad)])
+        assert exc.value.code == 2
+        assert f"{flag} {bad}: read_delay -1.00 ms is negative" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        compare.main(["--servo-params", str(tmp_path / "absent.json")])
+    assert exc.value.code == 2
+    assert "no such servo calibration" in capsys.readouterr().err
+
+
+SHORT_FIT: Final = SysidConfig(
+    segment_seconds=1.5,
+    burn_in=0.2,
+    heldout_every=3,
+    fixed=("compliance_margin", "punch", "joint_damping"),
+)
+"""The truth tests' fit of their short logs: the parameters a few seconds pin best."""
+
+
+def _assert_recovers_the_truth(fit: Fit) -> None:
+    assert fit.values["compliance_slope"] == pytest.approx(48.0, rel=PARAM_TOLERANCE)
+    assert fit.values["voltage"] == pytest.approx(10.5, rel=PARAM_TOLERANCE)
+    # The read latency is not asserted here: in one process the bus thread shares the GIL with
+    # the runtime, and on a loaded machine its sample instants drift by milliseconds
+    # (benchmarks/bench_sysid.py measures it with the robot in its own process).
+    held = fit.rms["heldout"]
+    assert held["fitted"] <= HELDOUT_RATIO * held["nominal"]
+
+
 def _record(tmp_path: Path, hidden: bool) -> Path:
-    servo = {}
+    servo, latency = {}, 0.0
     if hidden:
-        servo = dict(
-            servo=TRUTH.servo,
-            joint_frictionloss=TRUTH.joint_frictionloss,
-            joint_damping=TRUTH.joint_damping,
-        )
-    robot = VirtualRobot(
-        MujocoBackend(initial="home", stand=True, **servo),
-        read_latency=TRUTH_LATENCY if hidden else 0.0,
-    )
+        servo, latency = calibrated_servos(dataclasses.replace(TRUTH, read_delay=TRUTH_LATENCY))
+    robot = VirtualRobot(MujocoBackend(initial="home", stand=True, **servo), read_latency=latency)
     path = tmp_path / "sysid.csv"
     ctl = SysidController(SHORT)
     with robot, Bus.open(robot.bus.path) as bus:
@@ -228,20 +289,9 @@ def _record(tmp_path: Path, hidden: bool) -> Path:
 @pytest.mark.realtime
 def test_the_fit_recovers_the_hidden_servo_of_the_virtual_robot(tmp_path: Path) -> None:
     log = read_log(_record(tmp_path, hidden=True))
-    config = SysidConfig(
-        segment_seconds=1.5,
-        burn_in=0.2,
-        heldout_every=3,
-        fixed=("compliance_margin", "punch", "joint_damping"),
-    )
+    config = SHORT_FIT
     fit = identify([log], config, progress=lambda s: None)
-    assert fit.values["compliance_slope"] == pytest.approx(48.0, rel=PARAM_TOLERANCE)
-    assert fit.values["voltage"] == pytest.approx(10.5, rel=PARAM_TOLERANCE)
-    # The read latency is not asserted here: in one process the bus thread shares the GIL with
-    # the runtime, and on a loaded machine its sample instants drift by milliseconds
-    # (benchmarks/bench_sysid.py measures it with the robot in its own process).
-    held = fit.rms["heldout"]
-    assert held["fitted"] <= HELDOUT_RATIO * held["nominal"]
+    _assert_recovers_the_truth(fit)
 
     # The CLI: a converged fit writes the JSON and the plot; one that does not writes nothing.
     out = tmp_path / "servo.json"
@@ -251,6 +301,39 @@ def test_the_fit_recovers_the_hidden_servo_of_the_virtual_robot(tmp_path: Path) 
     assert not out.exists() and not list(tmp_path.glob(".servo*"))
     write_json(out, report(fit, [log], config))
     assert read_calibration(out).servo.compliance_slope == fit.values["compliance_slope"]
+
+
+def _record_walk(tmp_path: Path) -> Path:
+    servo, latency = calibrated_servos(dataclasses.replace(TRUTH, read_delay=TRUTH_LATENCY))
+    robot = VirtualRobot(MujocoBackend(initial="sit", **servo), read_latency=latency)
+    path = tmp_path / "walk.csv"
+    cfg = RuntimeConfig(home_ramp_time=1.0, sit_ramp_time=0.5, command=WALK)
+    with robot, Bus.open(robot.bus.path) as bus:
+        rt = Runtime(bus, TripodGaitController(), cfg, log=CsvLog(path))
+        rt.startup()
+        rt.loop(WALK_SECONDS)
+        rt.shutdown()
+        rt.log.close()
+    return path
+
+
+@pytest.mark.realtime
+def test_a_walking_log_fits_with_the_torso_free_on_the_floor(tmp_path: Path) -> None:
+    log = read_log(_record_walk(tmp_path))
+    config = dataclasses.replace(SHORT_FIT, ground=True)
+    _assert_recovers_the_truth(identify([log], config, progress=lambda s: None))
+
+    # A walking log is replayed from sitting; one cut after the start is refused with why.
+    cut = dataclasses.replace(
+        log,
+        **{
+            f.name: getattr(log, f.name)[100:]
+            for f in dataclasses.fields(log)
+            if isinstance(getattr(log, f.name), np.ndarray)
+        },
+    )
+    with pytest.raises(ValueError, match="rad from sitting"):
+        identify([cut], config, progress=lambda s: None)
 
 
 def test_a_fit_that_cannot_converge_raises(good_log: Path) -> None:

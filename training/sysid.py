@@ -3,7 +3,8 @@
 Fits the simulator's AX-12A servos (compliance margin and slope, punch, supply voltage or stall
 torque and no-load speed, gearbox friction and damping, read delay and jitter, optionally a
 torque scale per joint group) to ``hantr-deploy`` logs recorded with the torso on a stand
-(``hantr-deploy --sysid``), by replaying the logged goals in the simulator (:mod:`envs.sysid`).
+(``hantr-deploy --sysid``) or, with ``--ground``, walked on flat ground, by replaying the logged
+goals in the simulator (:mod:`envs.sysid`).
 Writes ``servo.json`` (the calibration that ``train.py env.servo_params=servo.json`` trains on,
 the uncertainties, the error before and after) and ``servo.png`` next to it, each atomically.
 
@@ -29,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m training.sysid",
         description="Fit the simulator's servo model to hantr-deploy CSV logs (torso on a"
-        " stand, e.g. hantr-deploy --sysid --log LOG.csv).",
+        " stand, e.g. hantr-deploy --sysid --log LOG.csv; or walked on flat ground, --ground).",
     )
     ap.add_argument("logs", nargs="+", type=Path, metavar="LOG.csv", help="hantr-deploy logs")
     ap.add_argument("--out", type=Path, required=True, help="the calibration JSON to write")
@@ -46,6 +47,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--group-scales", action="store_true", help="a torque scale per joint group")
     ap.add_argument("--fix", action="append", default=[], metavar="NAME", help="hold at nominal")
+    ap.add_argument(
+        "--ground",
+        action="store_true",
+        help="the logs were walked with the torso free on flat ground (any hantr-deploy run,"
+        " from sitting): replay each whole on the floor instead of on a stand",
+    )
     ap.add_argument("--segment-seconds", type=float, default=3.0)
     ap.add_argument("--max-iterations", type=int, default=30)
     ap.add_argument("--threads", type=int, default=0, help="batch stepper threads (0: all)")
@@ -66,6 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             strength=args.strength,
             group_scales=args.group_scales,
             fixed=tuple(args.fix),
+            ground=args.ground,
             segment_seconds=args.segment_seconds,
             max_iterations=args.max_iterations,
             nthread=args.threads,
