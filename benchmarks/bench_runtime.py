@@ -1,7 +1,7 @@
 """The runtime's own compute per control cycle on this CPU, bus excluded.
 
     python benchmarks/bench_runtime.py [--cycles 2000] [--hidden 256,128,128] [--bundle DIR]
-        [--repeats 5]
+        [--repeats 5] [--pace 0.02]
 
 What one cycle costs between reading the servos and writing the goals:
 
@@ -21,6 +21,12 @@ so that all see the same load. Prints, per cycle, the median of the blocks' medi
 time of the thread (what the load of other processes changes least) and of the wall time, and
 the wall time's 99th percentile, in microseconds; the target is <= 1 ms. The networks are
 random, written to a temporary directory with numpy.
+
+By default the cycles run back to back, with every cache warm for the next. The control loop
+runs one every 20 ms and sleeps (or reads the bus) in between, which evicts them: ``--pace
+0.02`` starts one cycle every 0.02 s instead, and measures what the loop pays (on this machine
+about twice the back-to-back figure, the CPU time too, so not the other processes'; a busy wait
+instead of the sleep did not bring it back, docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -97,15 +103,19 @@ def _reading(rng: np.random.Generator) -> Reading:
 
 
 def time_cycles(
-    controller: Callable[[ControlInput], np.ndarray] | None, cycles: int
+    controller: Callable[[ControlInput], np.ndarray] | None, cycles: int, pace: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-cycle seconds of controller + safety filter + ticks + monitor: (wall, thread CPU)."""
+    """Per-cycle seconds of controller + safety filter + ticks + monitor: (wall, thread CPU).
+
+    ``pace`` > 0 starts a cycle every ``pace`` seconds, sleeping in between, as the loop does.
+    """
     rng = np.random.default_rng(1)
     filt = SafetyFilter(period=0.02)
     filt.reset(np.zeros(N))
     monitor = SafetyMonitor()
     readings = [_reading(rng) for _ in range(64)]
     wall, cpu = np.empty(cycles), np.empty(cycles)
+    deadline = time.perf_counter()
     for k in range(cycles):
         r = readings[k % len(readings)]
         c0, t0 = time.thread_time(), time.perf_counter()
@@ -116,6 +126,9 @@ def time_cycles(
         filt.goal_ticks()
         wall[k], cpu[k] = time.perf_counter() - t0, time.thread_time() - c0
         del verdict
+        if pace > 0:
+            deadline += pace
+            time.sleep(max(0.0, deadline - time.perf_counter()))
     return wall, cpu
 
 
@@ -126,7 +139,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5, help="blocks per case, interleaved")
     ap.add_argument("--hidden", default="256,128,128", help="hidden layer sizes")
     ap.add_argument("--bundle", help="also time this exported bundle")
+    ap.add_argument(
+        "--pace",
+        type=float,
+        default=0.0,
+        help="start a cycle every PACE s, as the loop (0: back to back)",
+    )
     args = ap.parse_args()
+    if args.pace < 0:
+        ap.error(f"--pace must be >= 0 s, got {args.pace}")
     hidden = tuple(int(h) for h in args.hidden.split(","))
     with tempfile.TemporaryDirectory() as tmp:
         cases: dict[str, Callable[[ControlInput], np.ndarray] | None] = {}
@@ -154,13 +175,14 @@ def main() -> None:
         print(
             f"runtime compute per cycle, {args.repeats} x {args.cycles} cycles a case,"
             f" target <= {TARGET_S * 1e6:.0f} us"
+            + (f", one cycle every {args.pace:g} s" if args.pace else ", back to back")
         )
         for ctrl in cases.values():
             time_cycles(ctrl, min(200, args.cycles))  # warm up
         medians = {name: [] for name in cases}
         for _ in range(args.repeats):
             for name, ctrl in cases.items():
-                wall, cpu = time_cycles(ctrl, args.cycles)
+                wall, cpu = time_cycles(ctrl, args.cycles, args.pace)
                 medians[name].append((np.median(cpu), np.median(wall), np.percentile(wall, 99)))
         for name, m in medians.items():
             cpu, wall, p99 = (float(np.median(col)) * 1e6 for col in zip(*m, strict=True))
