@@ -35,7 +35,7 @@ import numpy as np
 from deploy.priority import CONTROL_NICENESS
 from deploy.runlog import read_log
 from envs.servo import CALIBRATION_FORMAT, CALIBRATION_VERSION, ServoCalibration, ServoParams
-from envs.sysid import SysidConfig, identify
+from envs.sysid import FitError, SysidConfig, identify
 
 TRUTH = ServoCalibration(
     servo=ServoParams(compliance_slope=48.0, voltage=10.5),
@@ -176,7 +176,11 @@ def main() -> int:
             print(f"recording {args.seconds:g} s of {what} with the {name} servos ...")
             log = read_log(record(d, args.seconds, hidden, args.ground))
             cfg = SysidConfig(nthread=args.threads, ground=args.ground)
-            fit = identify([log], cfg, progress=lambda s: print("  " + s, flush=True))
+            try:
+                fit = identify([log], cfg, progress=lambda s: print("  " + s, flush=True))
+            except FitError as exc:  # a figure too: say it, and measure the other log
+                print(f"{name}: the fit did not converge: {exc}")
+                continue
             fits[name] = fit
             print(f"{name}: fit in {fit.seconds:.0f} s, {fit.iterations} iterations")
             for part, rms in fit.rms.items():
@@ -192,7 +196,9 @@ def main() -> int:
         "joint_frictionloss": TRUTH.joint_frictionloss,
         "joint_damping": TRUTH.joint_damping,
     }
-    hid, nom = fits["hidden"], fits["nominal"]
+    hid, nom = fits.get("hidden"), fits.get("nominal")
+    if hid is None:
+        return 1
     print("hidden servos: fitted (std) against the truth; the nominal robot's fit for reference")
     for name, value in truth.items():
         got = hid.values[name]
@@ -200,8 +206,10 @@ def main() -> int:
         print(
             f"  {name:20s} truth {value:.4g}  fitted {got:.4g} (+- {hid.std[name]:.2g},"
             f" {err:+.1%}){'' if hid.identifiable[name] else ' not determined'};"
-            f" nominal robot {nom.values[name]:.4g}"
+            f" nominal robot {nom.values[name] if nom else float('nan'):.4g}"
         )
+    if nom is None:
+        return 1
     extra = (hid.values["read_delay"] - nom.values["read_delay"]) * 1e3
     print(
         f"  read latency: hidden {hid.values['read_delay'] * 1e3:.2f} ms, nominal"

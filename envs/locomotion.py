@@ -60,7 +60,12 @@ class RewardScales:
     tracking_lin_vel: float = 2.0
     tracking_ang_vel: float = 1.0
     lin_vel_z: float = -2.0
-    ang_vel_xy: float = -0.05
+    ang_vel_xy: float = -0.3
+    """The torso's roll and pitch rates, ``|omega_xy|^2`` [(rad/s)^2]. legged_gym's -0.05 let the
+    residual policy rock the torso: 0.48 (rad/s)^2 on flat ground at 0.15 m/s against its gait's
+    0.037 alone (measured, 2026-12-24). With -0.3 the default run is steadier on every terrain
+    and tracks as well or better on all but the steps at 0.15 m/s; -1.0 was steadier still but
+    slowed the policy to 0.111 m/s at a 0.15 m/s command (docs/training.md)."""
     orientation: float = -5.0
     height: float = -50.0
     torques: float = -0.02
