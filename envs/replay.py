@@ -41,7 +41,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from deploy.runlog import RunLog
+from deploy.runlog import LogError, RunLog
 from deploy.schedule import BusSchedule, runtime_schedule, thesis_schedule
 from envs import hantr_model
 from envs.servo import ServoParams, servo_torque
@@ -355,7 +355,8 @@ class GroundReplay(StandReplay):
     one is one simulation from its first row (see the module docstring).
 
     Raises:
-        ValueError: no segments, or a log whose first reading is not the robot sitting.
+        ValueError: no segments.
+        deploy.runlog.LogError: a log whose first reading is not the robot sitting.
     """
 
     keyframe = hantr_model.KEY_SIT
@@ -374,7 +375,7 @@ class GroundReplay(StandReplay):
         for j in sims:
             off = np.max(np.abs(logs[j].present[0] - sit))
             if not off <= SIT_TOLERANCE:
-                raise ValueError(
+                raise LogError(
                     f"{logs[j].path}: its first reading is {off:.2f} rad from sitting: a walking"
                     " log is replayed from the robot sitting on the floor, where hantr-deploy's"
                     " logs start; log from the start of a run (or replay it on the stand)"

@@ -402,7 +402,7 @@ def identify(
     """Fit the servo parameters to ``logs`` (see the module docstring).
 
     Raises:
-        deploy.runlog.LogError: a log moves too little.
+        deploy.runlog.LogError: a log moves too little, or (``ground``) does not start sitting.
         FitError: no segments to fit, or the fit did not converge.
     """
     config = config or SysidConfig()

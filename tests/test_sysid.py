@@ -332,8 +332,19 @@ def test_a_walking_log_fits_with_the_torso_free_on_the_floor(tmp_path: Path) -> 
             if isinstance(getattr(log, f.name), np.ndarray)
         },
     )
-    with pytest.raises(ValueError, match="rad from sitting"):
+    with pytest.raises(LogError, match="rad from sitting"):
         identify([cut], config, progress=lambda s: None)
+
+
+def test_the_cli_says_what_is_wrong_with_its_input(
+    good_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "servo.json"
+    assert cli.main([str(good_log), "--out", str(out), "--fix", "elasticity"]) == cli.EXIT_USAGE
+    assert "cannot fix ['elasticity']" in capsys.readouterr().err
+    assert cli.main([str(tmp_path / "absent.csv"), "--out", str(out)]) == cli.EXIT_USAGE
+    assert "cannot read the log" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_a_fit_that_cannot_converge_raises(good_log: Path) -> None:

@@ -78,9 +78,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             max_iterations=args.max_iterations,
             nthread=args.threads,
         )
+    except ValueError as exc:  # the arguments
+        print(f"sysid: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
         logs = [read_log(path) for path in args.logs]
         fit = identify(logs, config, progress=lambda s: print(s, flush=True))
-    except (LogError, ValueError) as exc:
+    except LogError as exc:  # a log (only: any other error is a bug, and shows as one)
         print(f"sysid: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except FitError as exc:
