@@ -191,6 +191,21 @@ class Replayed:
     segment_of: np.ndarray
 
 
+def _goals_in_force(
+    log: RunLog, timing: LogTiming, rows: np.ndarray, grid: np.ndarray, dt: float
+) -> np.ndarray:
+    """The goal acting at each physics step of ``grid`` (steps,) [s]: (steps, 24) [rad].
+
+    ``rows[0]``'s goal acts before the first write; each of ``rows[1:]`` from the physics step
+    nearest its write, as :func:`deploy.schedule.sim_timing` rounds; after the last, the last.
+    """
+    out = np.empty((grid.size, spec.NUM_JOINTS))
+    for i in spec.SERVO_IDS:
+        written = np.searchsorted(timing.write[rows[1:], i], grid + 0.5 * dt, "right")
+        out[:, i] = log.goal[rows[written], i]
+    return out
+
+
 def _stacked(candidates: Sequence[Candidate]) -> ServoParams:
     """The candidates' servo parameters as (C, 1, 24) arrays: one row per candidate."""
     fields = {}
@@ -266,11 +281,7 @@ class StandReplay:
         for j, s in enumerate(segs):
             log, tm = logs[s.log], timings[s.log]
             rows = np.arange(s.first - 1, s.last + 1)  # the goal in force at the start, then on
-            for i in spec.SERVO_IDS:
-                # A goal acts from the physics step nearest its write, as deploy.schedule's
-                # sim_timing rounds; rows after the segment keep its last goal.
-                written = np.searchsorted(tm.write[rows[1:], i], grid[j] + 0.5 * dt, "right")
-                goals[:, j, i] = log.goal[rows[written], i]
+            goals[:, j] = _goals_in_force(log, tm, rows, grid[j], dt)
             cmp = s.compared
             sample.append(tm.sample[cmp] - self._start[j])
             logged.append(log.present[cmp])
@@ -395,9 +406,7 @@ class GroundReplay(StandReplay):
             log, tm = logs[j], timings[j]
             # Before the first write the robot holds the first goal (the pose it sits in).
             rows = np.concatenate([[0], np.arange(last[j] + 1)])
-            for i in spec.SERVO_IDS:
-                written = np.searchsorted(tm.write[rows[1:], i], grid[n] + 0.5 * dt, "right")
-                goals[:, n, i] = log.goal[rows[written], i]
+            goals[:, n] = _goals_in_force(log, tm, rows, grid[n], dt)
         self._goals = goals
         sim_of = {j: n for n, j in enumerate(sims)}
         sample, logged, owner, sim = [], [], [], []
