@@ -133,7 +133,9 @@ class SysidConfig:
         burn_in: start of each segment not compared [s].
         heldout_every: every n-th segment is held out of the fit (0: none).
         max_iterations: Levenberg-Marquardt iterations before giving up.
-        tolerance: converged when an accepted step lowers the cost by less than this share.
+        tolerance: converged when an accepted step lowers the cost by less than this share, or
+            when no step lowers it and the Gauss-Newton model predicts less than this share (or
+            less than the fit's own uncertainty, :func:`levenberg_marquardt`) to gain.
         fd_step: finite-difference step, in prior standard deviations.
         nthread: threads of the batch stepper (0: all CPUs).
     """
@@ -283,9 +285,14 @@ def levenberg_marquardt(
     Returns:
         ``(z, iterations, trace)``.
 
+    Where no damped step lowers the cost, the fit has converged if the undamped Gauss-Newton
+    step would lower it by less than ``tolerance`` of it or by less than one unit per fitted
+    parameter (the cost is a chi-square: that step stays within the fit's own uncertainty,
+    about a posterior standard deviation per parameter, which no data in the logs resolve).
+
     Raises:
         FitError: not converged within ``max_iterations``, or no step lowers the cost while
-            the Gauss-Newton model still predicts a decrease of at least ``tolerance``.
+            the Gauss-Newton model still predicts more than that.
     """
     lo, hi = _lower_upper(problem.params)
     z = np.clip(np.zeros(len(problem.params)), lo, hi)
@@ -305,6 +312,7 @@ def levenberg_marquardt(
         # What the undamped Gauss-Newton step would lower the cost by, as a share of it: the
         # model's own measure of how far the optimum is.
         predicted = float(g @ np.linalg.solve(hess, g)) / c
+        settled = predicted < max(config.tolerance, z.size / c)
         while True:
             step = np.linalg.solve(hess + mu * np.diag(np.diag(hess)), -g)
             z_new = np.clip(z + step, lo, hi)
@@ -313,10 +321,10 @@ def levenberg_marquardt(
             if c_new < c:
                 break
             mu *= 4.0
-            if mu > 1e8 and predicted < config.tolerance:
-                # At the optimum within the tolerance, where the replay's cost is not smooth
-                # enough (contacts, the bus schedule's discrete instants) for a step to lower
-                # it: converged, not failed.
+            if mu > 1e8 and settled:
+                # At the optimum within the tolerance or the fit's uncertainty, where the
+                # replay's cost is not smooth enough (contacts, the bus schedule's discrete
+                # instants) for a step to lower it: converged, not failed.
                 progress(
                     f"sysid: iteration {it}: no step lowers the cost, and the model predicts at"
                     f" most -{predicted:.1e}: converged"
@@ -325,7 +333,9 @@ def levenberg_marquardt(
             if mu > 1e8:
                 raise FitError(
                     f"no step lowers the error after {it} iterations (RMS"
-                    f" {np.degrees(_rms(r)):.3f} deg): the logs may not excite the fitted"
+                    f" {np.degrees(_rms(r)):.3f} deg; the model predicted -{predicted:.1e}, above"
+                    f" the tolerance {config.tolerance:g} and {z.size} parameters' chi-square"
+                    f" {z.size / c:.1e}): the logs may not excite the fitted"
                     " parameters; fix some (--fix) or record hantr-deploy --sysid"
                 )
         gain = (c - c_new) / c

@@ -405,6 +405,18 @@ def test_a_fit_that_stalls_at_its_optimum_has_converged() -> None:
     assert iterations == 2
     assert z == pytest.approx(problem.optimum(), abs=LINEAR_FIT_TOLERANCE)
 
+    # Refused after one damped step, with no tolerance at all: what the model still predicts
+    # is far below one unit of chi-square per parameter, inside the fit's own uncertainty, so
+    # the fit has converged there too (short walking logs stalled so, at -1.5e-4 of the cost).
+    problem = _RefusingBowl(refuse_from=2)
+    said.clear()
+    z, iterations, _ = levenberg_marquardt(problem, SysidConfig(tolerance=0.0), said.append)
+    assert "no step lowers the cost" in said[-1] and "converged" in said[-1]
+    assert iterations == 1
+    hess = (problem.a / NOISE).T @ (problem.a / NOISE) + np.eye(2)
+    off = z - problem.optimum()
+    assert off @ hess @ off < len(problem.params)  # within a posterior std a parameter
+
     # Refused from the start, where the model still predicts most of the cost: a failure.
     with pytest.raises(FitError, match="no step lowers"):
         levenberg_marquardt(_RefusingBowl(refuse_from=1), SysidConfig(), lambda s: None)
