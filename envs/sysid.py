@@ -56,6 +56,22 @@ MIN_MOVING: Final = 0.2
 """Least share of cycles in which some goal changes [-]."""
 
 
+STALL_CONFIDENCE: Final = 1.6449
+"""The standard normal's 95th percentile: a stall whose predicted gain lies inside the fit's
+95 % confidence region is convergence (:func:`levenberg_marquardt`)."""
+
+
+def chi2_quantile(dof: int, z: float = STALL_CONFIDENCE) -> float:
+    """The chi-square's quantile at the normal's ``z`` for ``dof`` degrees of freedom [-].
+
+    Wilson and Hilferty's cube-root approximation, so the fit needs no scipy: against the
+    exact 95th percentile 3.75 for 3.84 at 1 degree of freedom (-2.5 %), 9.46 for 9.49 at 4,
+    14.05 for 14.07 at 7, within 0.4 % from 4 on (the fit has 4 to 11 parameters).
+    """
+    h = 2.0 / (9.0 * dof)
+    return dof * (1.0 - h + z * math.sqrt(h)) ** 3
+
+
 class FitError(RuntimeError):
     """The fit cannot be made or did not converge; the message says why and what to try."""
 
@@ -286,9 +302,10 @@ def levenberg_marquardt(
         ``(z, iterations, trace)``.
 
     Where no damped step lowers the cost, the fit has converged if the undamped Gauss-Newton
-    step would lower it by less than ``tolerance`` of it or by less than one unit per fitted
-    parameter (the cost is a chi-square: that step stays within the fit's own uncertainty,
-    about a posterior standard deviation per parameter, which no data in the logs resolve).
+    step would lower it by less than ``tolerance`` of it, or by less than the 95th percentile of
+    a chi-square with one degree of freedom per fitted parameter (:data:`STALL_CONFIDENCE`): the
+    cost is a chi-square, so the model's optimum then lies inside the fit's own 95 % confidence
+    region, which the logs cannot tell from where the fit is.
 
     Raises:
         FitError: not converged within ``max_iterations``, or no step lowers the cost while
@@ -312,7 +329,7 @@ def levenberg_marquardt(
         # What the undamped Gauss-Newton step would lower the cost by, as a share of it: the
         # model's own measure of how far the optimum is.
         predicted = float(g @ np.linalg.solve(hess, g)) / c
-        settled = predicted < max(config.tolerance, z.size / c)
+        settled = predicted < max(config.tolerance, chi2_quantile(z.size) / c)
         while True:
             step = np.linalg.solve(hess + mu * np.diag(np.diag(hess)), -g)
             z_new = np.clip(z + step, lo, hi)
@@ -334,8 +351,8 @@ def levenberg_marquardt(
                 raise FitError(
                     f"no step lowers the error after {it} iterations (RMS"
                     f" {np.degrees(_rms(r)):.3f} deg; the model predicted -{predicted:.1e}, above"
-                    f" the tolerance {config.tolerance:g} and {z.size} parameters' chi-square"
-                    f" {z.size / c:.1e}): the logs may not excite the fitted"
+                    f" the tolerance {config.tolerance:g} and the {z.size} parameters' 95 %"
+                    f" region {chi2_quantile(z.size) / c:.1e}): the logs may not excite the fitted"
                     " parameters; fix some (--fix) or record hantr-deploy --sysid"
                 )
         gain = (c - c_new) / c

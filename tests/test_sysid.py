@@ -393,6 +393,19 @@ class _RefusingBowl:
         return np.linalg.solve(a.T @ a + np.eye(2), a.T @ (a @ self.truth - e))
 
 
+CHI2_95: Final = {4: 9.488, 7: 14.067, 11: 19.675}
+"""The chi-square's 95th percentiles for the fit's parameter counts (statistical tables)."""
+CHI2_TOLERANCE: Final = 0.004
+"""Relative error allowed on the cube-root approximation from 4 degrees of freedom on."""
+
+
+def test_the_stall_rule_reads_the_chi_square_table() -> None:
+    from envs.sysid import chi2_quantile
+
+    for dof, exact in CHI2_95.items():
+        assert chi2_quantile(dof) == pytest.approx(exact, rel=CHI2_TOLERANCE)
+
+
 def test_a_fit_that_stalls_at_its_optimum_has_converged() -> None:
     # Two damped Gauss-Newton steps land on the optimum of a linear problem; every later trial
     # is refused. Where the model predicts less than the tolerance to gain, that
@@ -406,8 +419,8 @@ def test_a_fit_that_stalls_at_its_optimum_has_converged() -> None:
     assert z == pytest.approx(problem.optimum(), abs=LINEAR_FIT_TOLERANCE)
 
     # Refused after one damped step, with no tolerance at all: what the model still predicts
-    # is far below one unit of chi-square per parameter, inside the fit's own uncertainty, so
-    # the fit has converged there too (short walking logs stalled so, at -1.5e-4 of the cost).
+    # is far inside the fit's own 95 % confidence region, so the fit has converged there too
+    # (5 s walking logs stalled so at -1.5e-4 and -8.8e-4 of their cost, 4.5 chi-square units).
     problem = _RefusingBowl(refuse_from=2)
     said.clear()
     z, iterations, _ = levenberg_marquardt(problem, SysidConfig(tolerance=0.0), said.append)
