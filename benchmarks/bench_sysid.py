@@ -7,8 +7,10 @@
    pty of ``python -m envs.virtual_robot --stand`` in its own process, one with the datasheet's
    servos, one with hidden ones (compliance slope 48, 10.5 V, 30 % more gearbox friction and
    damping, 4 ms more read latency); each fitted with every parameter. Printed: the recovered
-   values against the truth, the read latency recovered as the difference of the two fits'
-   (each has the virtual robot's own offset), held-out RMS of nominal and fitted, fit time.
+   values against the truth; each fit's read delay and jitter against the ones its robot
+   measured (``--timing-log``: the added latency, the wire and the operating system's delivery
+   of the pty's bytes, :func:`envs.replay.measured_read_delay`), and the difference of the two
+   fits' delays against the 4 ms added; held-out RMS of nominal and fitted, fit time.
 
 With ``--ground`` the logs are walks instead: ``hantr-deploy --gait tripod --command 0.15,0,0``
 for ``--seconds`` on the virtual robot free on its flat floor, fitted with the torso free
@@ -33,7 +35,9 @@ from typing import Final
 import numpy as np
 
 from deploy.priority import CONTROL_NICENESS
-from deploy.runlog import read_log
+from deploy.runlog import RunLog, read_log
+from deploy.virtual_bus import load_timing_record
+from envs.replay import log_timing, measured_read_delay, schedule_for
 from envs.servo import CALIBRATION_FORMAT, CALIBRATION_VERSION, ServoCalibration, ServoParams
 from envs.sysid import FitError, SysidConfig, identify
 
@@ -119,8 +123,17 @@ WALK_COMMAND: Final = "0.15,0,0"
 
 
 def record(directory: Path, seconds: float, hidden: bool, ground: bool = False) -> Path:
-    """A --sysid log (or with ``ground`` a walk) through hantr-deploy over a virtual robot's pty."""
-    cmd = [sys.executable, "-m", "envs.virtual_robot"]
+    """A --sysid log (or with ``ground`` a walk) through hantr-deploy over a virtual robot's pty.
+
+    The robot's timing record goes to ``timing.npz`` beside the log.
+    """
+    cmd = [
+        sys.executable,
+        "-m",
+        "envs.virtual_robot",
+        "--timing-log",
+        str(directory / "timing.npz"),
+    ]
     cmd += ["--initial", "sit"] if ground else ["--stand", "--initial", "home"]
     if hidden:
         truth = directory / "truth.json"
@@ -155,6 +168,15 @@ def record(directory: Path, seconds: float, hidden: bool, ground: bool = False) 
     return log
 
 
+def true_delay(log: RunLog, config: SysidConfig) -> tuple[float, float]:
+    """The read delay and jitter [s] the robot measured for ``log`` (its ``timing.npz``)."""
+    reads, writes = load_timing_record(Path(log.path).parent / "timing.npz")
+    schedule = schedule_for(config.bus_schedule, log.period, bulk_read=config.bulk_read)
+    timing = log_timing(log, schedule)
+    got = measured_read_delay(log, timing, reads, writes)
+    return got.delay, got.jitter
+
+
 def main() -> int:
     """Print the figures."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -183,6 +205,13 @@ def main() -> int:
                 continue
             fits[name] = fit
             print(f"{name}: fit in {fit.seconds:.0f} s, {fit.iterations} iterations")
+            delay, jitter = true_delay(log, cfg)
+            got = fit.values["read_delay"]
+            print(
+                f"  read delay against the log's instants: fitted {got * 1e3:.2f} ms, measured"
+                f" by the robot {delay * 1e3:.2f} ms ({(got - delay) / delay:+.1%}); jitter"
+                f" fitted {fit.calibration.read_jitter * 1e3:.2f} ms, measured {jitter * 1e3:.2f}"
+            )
             for part, rms in fit.rms.items():
                 print(
                     f"  RMS {part}: nominal {rms['nominal'] * 1e3:.2f} mrad, fitted"

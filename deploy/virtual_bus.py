@@ -42,7 +42,8 @@ the last call, which may be long; subdivide it as the integrator needs.
 
 Not modelled: wheel mode motion (CW = CCW = 0 turns the angle check off, the position holds),
 compliance and punch (stored, no effect), the alarm LED blinking, and EEPROM wear. Standard
-library, numpy and :mod:`hantr_rl.spec` only.
+library, numpy, :mod:`hantr_rl.spec` and :mod:`hantr_rl.atomic` only. With ``record_timing``
+it records when each servo sampled and took its goals (:class:`TimingRecord`).
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ from typing import Any, Literal
 import numpy as np
 
 from hantr_rl import spec
+from hantr_rl.atomic import atomic_path
 
 from . import protocol as p
 from .pty_device import PtyDevice
@@ -103,6 +105,10 @@ class PresentState:
 
 class ServoBackend(abc.ABC):
     """Physics behind the virtual servos: one index per physical servo, SI units."""
+
+    lag: float = 0.0
+    """Wall time the physics did not simulate (a starved CPU) [s]: the physics' clock is the
+    wall clock less this; a backend that always keeps up leaves it 0."""
 
     @property
     @abc.abstractmethod
@@ -525,6 +531,39 @@ class VirtualBusStats:
     worst_lateness: float = 0.0
 
 
+class TimingRecord:
+    """When the virtual servos really sampled their positions and took their goals.
+
+    The truth a servo identification's read delay is measured against (``python -m
+    envs.virtual_robot --timing-log``, :func:`envs.replay.measured_read_delay`): the wire model,
+    the added ``read_latency`` and the operating system's delivery of the pty's bytes, as they
+    happened. Instants are on the physics' clock: ``time.monotonic()`` (the runtime's clock,
+    when both run on one machine) less the backend's :attr:`ServoBackend.lag`.
+
+    Attributes:
+        reads: one row per BULK_READ of Present Position: the instant servo ``i`` (its index,
+            0..23) sampled, NaN for a servo that did not (R, 24) [s].
+        writes: instants SYNC_WRITEs of Goal Position took effect (W,) [s].
+    """
+
+    def __init__(self, num_servos: int = spec.NUM_JOINTS) -> None:
+        self.num_servos = num_servos
+        self.reads: list[np.ndarray] = []
+        self.writes: list[float] = []
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write ``reads`` and ``writes`` as an ``.npz`` archive, atomically."""
+        reads = np.array(self.reads).reshape(-1, self.num_servos)
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, reads=reads, writes=np.array(self.writes, dtype=float))
+
+
+def load_timing_record(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """``(reads (R, N), writes (W,))`` [s] of a :meth:`TimingRecord.save` archive."""
+    with np.load(path) as z:
+        return z["reads"], z["writes"]
+
+
 def angle_limit_ticks(kind: AngleLimits, index: int) -> tuple[int, int] | None:
     """CW/CCW limits [ticks] of servo ``index`` for a limit preset, None for the factory's.
 
@@ -560,6 +599,8 @@ class VirtualBus(PtyDevice):
             than the wire model, as the servo identification's hidden truth (``python -m
             envs.virtual_robot --read-latency-ms``). The simulation runs ahead to the sample;
             the host cannot write before the replies, so no write lands in the past.
+        record_timing: keep a :class:`TimingRecord` in :attr:`timing` (it grows by a row a
+            read: for measurements of minutes, not for serving for days).
     """
 
     def __init__(
@@ -573,6 +614,7 @@ class VirtualBus(PtyDevice):
         angle_limits: AngleLimits = "factory",
         seed: int | None = None,
         read_latency: float = 0.0,
+        record_timing: bool = False,
     ) -> None:
         super().__init__("virtual-bus")
         if not (math.isfinite(read_latency) and read_latency >= 0):
@@ -582,6 +624,7 @@ class VirtualBus(PtyDevice):
         self.baud = baud
         self.usb_latency = usb_latency
         self.stats = VirtualBusStats()
+        self.timing: TimingRecord | None = TimingRecord() if record_timing else None
         self.lock = threading.RLock()
         self._rng = random.Random(seed)
         self._faults = faults or FaultConfig()
@@ -759,6 +802,8 @@ class VirtualBus(PtyDevice):
                 # The goals take effect at the packet's last byte, as deploy.schedule models.
                 self._advance(end)
                 self._sync_write(params)
+                if self.timing is not None and params[:1] == bytes((p.GOAL_POSITION.address,)):
+                    self.timing.writes.append(end - self._backend.lag)
             return end
         if inst == p.Instruction.BULK_READ:
             if target == p.BROADCAST_ID and self.bulk_read:
@@ -807,6 +852,10 @@ class VirtualBus(PtyDevice):
         first = {}
         for servo in listening:
             first.setdefault(servo.servo_id, servo)
+        sampled = None
+        if self.timing is not None and p.PRESENT_POSITION.address in params[3::3]:
+            sampled = np.full(self.timing.num_servos, np.nan)
+            self.timing.reads.append(sampled)  # filled in as the servos sample
         for k in range(1, len(params), 3):
             length, servo_id, address = params[k], params[k + 1], params[k + 2]
             servo = first.get(servo_id)
@@ -817,6 +866,8 @@ class VirtualBus(PtyDevice):
             # Each servo samples as its own reply starts (deploy.schedule.runtime_schedule),
             # not when the instruction arrives: the last one 3 ms later at 1 Mbps.
             self._advance(t + servo.return_delay)
+            if sampled is not None and servo.index < sampled.size:
+                sampled[servo.index] = t + servo.return_delay - self._backend.lag
             flags = servo.conditions()
             error, data = servo.read(address, length)
             packet = p.status_packet(servo.servo_id, flags | error, data)

@@ -109,6 +109,75 @@ def usable_rows(log: RunLog, timing: LogTiming, skip_phases: Sequence[str] = ())
 
 
 @dataclass(frozen=True)
+class MeasuredDelay:
+    """The read delay a fit of a log should find, measured on the robot that recorded it.
+
+    Attributes:
+        delay: mean read delay against the log's instants [s] (what
+            :func:`envs.sysid.identify` fits as ``read_delay``).
+        jitter: spread (std) of a row's delay from cycle to cycle [s].
+        rows: log rows measured.
+    """
+
+    delay: float
+    jitter: float
+    rows: int
+
+
+def measured_read_delay(
+    log: RunLog, timing: LogTiming, reads: np.ndarray, writes: np.ndarray
+) -> MeasuredDelay:
+    """The read delay of ``log`` from a virtual robot's record of the same run (the truth).
+
+    The replay takes goal ``k`` at ``timing.write`` and samples servo ``i`` of row ``k`` at
+    ``timing.sample`` plus the fitted delay; the robot (:class:`deploy.virtual_bus.TimingRecord`:
+    ``reads`` (R, 24), ``writes`` (W,) [s], on the log's clock) took the goal ``w_k`` later and
+    sampled ``s_ki`` later. Moving the whole run by the mean ``w`` leaves its dynamics as they
+    were, so the delay is ``mean(s) - mean(w)``; the jitter is the spread of a row's mean ``s``
+    less the write before it. A row is matched to the record's first read, and first write,
+    inside its cycle ``[t_k, t_k+1)``; the runtime's schedule only (one SYNC_WRITE a cycle).
+
+    Raises:
+        ValueError: a schedule whose servos take their goals at different instants.
+        deploy.runlog.LogError: fewer than half the rows matched: a record of another run.
+    """
+    if not np.all(timing.write == timing.write[:, :1]):
+        raise ValueError("a measured read delay needs the runtime's schedule (one SYNC_WRITE)")
+    t = log.t
+    end = np.append(t[1:], np.inf)
+
+    def match(instants: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Index of the first instant in each row's cycle, and whether there is one (N,)."""
+        k = np.searchsorted(instants, t, side="left")
+        ok = k < instants.size
+        ok[ok] &= instants[k[ok]] < end[ok]
+        return np.minimum(k, max(instants.size - 1, 0)), ok
+
+    reads = reads[np.isfinite(reads).any(axis=1)]  # a read no servo answered sampled nothing
+    first = np.min(np.where(np.isfinite(reads), reads, np.inf), axis=1)
+    r, r_ok = match(first)
+    w, w_ok = match(np.asarray(writes, dtype=float))
+    ok = r_ok & w_ok & np.all(np.isfinite(timing.sample), axis=1)
+    if np.count_nonzero(ok) < max(1, log.rows // 2):
+        raise LogError(
+            f"{log.path}: only {np.count_nonzero(ok)} of {log.rows} rows match the timing record:"
+            " it is of another run (record it with the log: python -m envs.virtual_robot"
+            " --timing-log)"
+        )
+    idx = np.flatnonzero(ok)
+    s = reads[r[idx]] - timing.sample[idx]  # (M, 24) [s]; NaN for a servo that did not answer
+    wk = writes[w[idx]] - timing.write[idx, 0]  # (M,) [s]
+    row = np.nanmean(s, axis=1)  # every matched row has a sample: its first
+    after = np.diff(idx) == 1  # a row's sample against the write of the row before it
+    shift = row[1:][after] - wk[:-1][after]
+    return MeasuredDelay(
+        delay=float(np.nanmean(s) - np.mean(wk)),
+        jitter=float(np.std(shift)) if shift.size else 0.0,
+        rows=int(idx.size),
+    )
+
+
+@dataclass(frozen=True)
 class Segment:
     """Consecutive usable rows ``first..last`` of log ``log``.
 

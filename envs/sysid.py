@@ -287,6 +287,31 @@ def _jacobian(problem: _Problem, z: np.ndarray, r: np.ndarray, slope: np.ndarray
     return jac / NOISE
 
 
+def _roughness(problem: _Problem, z: np.ndarray, c: float, hess: np.ndarray, h: float) -> float:
+    """How far the cost leaves its quadratic model over the Jacobian's own step ``h`` [cost].
+
+    Along each coordinate ``k``, half the gap between the second difference ``c(z + h e_k) +
+    c(z - h e_k) - 2 c(z)`` and the model's ``2 h^2 H_kk``: 0 for a smooth cost near ``z``; on a
+    walking log, replayed whole with contacts from sitting, hundreds of units (about 2 % of the
+    cost), where a nudge of a thousandth of a prior standard deviation changes which foot lands
+    when. The largest over the coordinates, one batch of ``2 P`` candidates; a coordinate with
+    a bound within ``h`` is skipped, and an unreadable candidate counts as infinitely rough.
+    """
+    lo, hi = _lower_upper(problem.params)
+    ks = [k for k in range(z.size) if lo[k] <= z[k] - h and z[k] + h <= hi[k]]
+    if not ks:
+        return 0.0
+    zs = np.repeat(z[None], 2 * len(ks), axis=0)
+    for n, k in enumerate(ks):
+        zs[2 * n, k] += h
+        zs[2 * n + 1, k] -= h
+    r, _ = problem.evaluate(zs)
+    cs = np.sum((r / NOISE) ** 2, axis=(1, 2)) + np.sum(zs * zs, axis=1)
+    cs = np.where(np.isfinite(cs), cs, math.inf).reshape(len(ks), 2)
+    model = 2.0 * h * h * np.diag(hess)[ks]
+    return float(np.max(np.abs(cs[:, 0] + cs[:, 1] - 2.0 * c - model)) / 2.0)
+
+
 def _rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(r * r)))
 
@@ -302,10 +327,12 @@ def levenberg_marquardt(
         ``(z, iterations, trace)``.
 
     Where no damped step lowers the cost, the fit has converged if the undamped Gauss-Newton
-    step would lower it by less than ``tolerance`` of it, or by less than the 95th percentile of
+    step would lower it by less than ``tolerance`` of it; or by less than the 95th percentile of
     a chi-square with one degree of freedom per fitted parameter (:data:`STALL_CONFIDENCE`): the
     cost is a chi-square, so the model's optimum then lies inside the fit's own 95 % confidence
-    region, which the logs cannot tell from where the fit is.
+    region, which the logs cannot tell from where the fit is; or by less than the cost's own
+    roughness at the Jacobian's step (:func:`_roughness`): a gain the replay cannot resolve,
+    which no step can be expected to find.
 
     Raises:
         FitError: not converged within ``max_iterations``, or no step lowers the cost while
@@ -338,23 +365,27 @@ def levenberg_marquardt(
             if c_new < c:
                 break
             mu *= 4.0
-            if mu > 1e8 and settled:
-                # At the optimum within the tolerance or the fit's uncertainty, where the
-                # replay's cost is not smooth enough (contacts, the bus schedule's discrete
-                # instants) for a step to lower it: converged, not failed.
+            if mu <= 1e8:
+                continue
+            # Measured only here, at a stall: one more batch of the replay.
+            rough = _roughness(problem, z, c, hess, config.fd_step) / c
+            if settled or predicted < rough:
+                # At the optimum within the tolerance, the fit's uncertainty or the replay's
+                # resolution, where the cost is not smooth enough (contacts, the bus schedule's
+                # discrete instants) for a step to lower it: converged, not failed.
                 progress(
                     f"sysid: iteration {it}: no step lowers the cost, and the model predicts at"
-                    f" most -{predicted:.1e}: converged"
+                    f" most -{predicted:.1e} (the cost's roughness {rough:.1e}): converged"
                 )
                 return z, it - 1, trace
-            if mu > 1e8:
-                raise FitError(
-                    f"no step lowers the error after {it} iterations (RMS"
-                    f" {np.degrees(_rms(r)):.3f} deg; the model predicted -{predicted:.1e}, above"
-                    f" the tolerance {config.tolerance:g} and the {z.size} parameters' 95 %"
-                    f" region {chi2_quantile(z.size) / c:.1e}): the logs may not excite the fitted"
-                    " parameters; fix some (--fix) or record hantr-deploy --sysid"
-                )
+            raise FitError(
+                f"no step lowers the error after {it} iterations (RMS"
+                f" {np.degrees(_rms(r)):.3f} deg; the model predicted -{predicted:.1e}, above"
+                f" the tolerance {config.tolerance:g}, the {z.size} parameters' 95 %"
+                f" region {chi2_quantile(z.size) / c:.1e} and the cost's roughness {rough:.1e}):"
+                " the logs may not excite the fitted parameters; fix some (--fix) or record"
+                " hantr-deploy --sysid"
+            )
         gain = (c - c_new) / c
         z, r, slope, c = z_new, r_new, s_new, c_new
         mu = max(mu / 3.0, 1e-7)

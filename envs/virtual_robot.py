@@ -230,7 +230,7 @@ class VirtualRobot:
         imu: also serve a virtual MTi-30 reading the simulated torso (:attr:`imu`).
         imu_baud: the virtual MTi's serial speed [bit/s].
         **bus_options: :class:`deploy.virtual_bus.VirtualBus` arguments (baud, usb_latency,
-            faults, bulk_read, angle_limits, seed, read_latency).
+            faults, bulk_read, angle_limits, seed, read_latency, record_timing).
     """
 
     def __init__(
@@ -351,6 +351,13 @@ def build_parser() -> Any:
         " test; its read delay adds to --read-latency-ms (its jitter is not modelled)",
     )
     ap.add_argument(
+        "--timing-log",
+        type=Path,
+        default=None,
+        help="at exit, write when each servo really sampled and took its goals (.npz, the"
+        " truth of a fitted read delay: envs.replay.measured_read_delay)",
+    )
+    ap.add_argument(
         "--read-latency-ms",
         type=float,
         default=0.0,
@@ -386,6 +393,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         faults=faults,
         angle_limits=args.angle_limits,
         seed=args.seed,
+        record_timing=args.timing_log is not None,
     )
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -411,6 +419,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         robot.stop()
         if log is not None:
             log.close()
+        if args.timing_log is not None:
+            robot.bus.timing.save(args.timing_log)
         print(
             json.dumps(
                 {

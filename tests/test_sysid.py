@@ -25,6 +25,7 @@ from deploy.csvlog import CsvLog
 from deploy.runlog import LogError, check_motion, read_log
 from deploy.runtime import Runtime, RuntimeConfig
 from deploy.sysid import LIMIT_MARGIN, SysidController, SysidProfile
+from envs.replay import log_timing, measured_read_delay, schedule_for
 from envs.servo import ServoCalibration, ServoParams, read_calibration
 from envs.sysid import (
     NOISE,
@@ -64,6 +65,8 @@ HELDOUT_RATIO: Final = 0.8
 ``benchmarks/bench_sysid.py`` measures it (0.25 on 57 s logs); this 9 s log is recorded in real
 time in one process, and on a machine loaded by three other jobs its jitter gave 0.74
 (2026-12-15), so the test asks for a clear improvement, not the target."""
+TIMING_TOLERANCE: Final = 1e-12
+"""[s]: a measured read delay against the synthetic record's own sums, rounding only."""
 WALK: Final = (0.15, 0.0, 0.0)
 """The tripod gait's command in the walking log [m/s, m/s, rad/s]."""
 WALK_SECONDS: Final = 5.0
@@ -129,6 +132,33 @@ def test_a_log_reads_back_in_si_units(good_log: Path) -> None:
     # present = goal rounded to whole ticks, logged to 5 decimals
     assert np.max(np.abs(log.present - log.goal)) <= 0.5 * spec.AX12_RAD_PER_TICK + 1e-5
     check_motion(log, min_span=math.radians(10), min_moving=0.2)
+
+
+def test_the_measured_read_delay_is_the_records_samples_less_its_writes(good_log: Path) -> None:
+    """The truth of a fitted read delay, from a virtual robot's record of when it sampled.
+
+    Synthetic record: every servo samples 5 ms after the log's instant plus a per-row jitter,
+    the goals take effect 1 ms late: the replay's delay is 4 ms plus the mean jitter, its spread
+    the jitter's. Rows without a read are left out; a record of another run is refused.
+    """
+    log = read_log(good_log)
+    timing = log_timing(log, schedule_for("runtime", log.period))
+    jitter = np.random.default_rng(0).normal(0.0, 3e-4, log.rows)
+    reads = timing.sample + 0.005 + jitter[:, None]
+    writes = timing.write[:, 0] + 0.001
+    got = measured_read_delay(log, timing, reads[10:], writes)
+    assert got.rows == log.rows - 10
+    assert got.delay == pytest.approx(0.004 + np.mean(jitter[10:]), abs=TIMING_TOLERANCE)
+    assert got.jitter == pytest.approx(np.std(jitter[11:]), abs=TIMING_TOLERANCE)
+    silent = np.vstack([np.full((1, spec.NUM_JOINTS), np.nan), reads])  # nobody answered once
+    assert measured_read_delay(log, timing, silent, writes).delay == pytest.approx(
+        0.004 + np.mean(jitter), abs=TIMING_TOLERANCE
+    )
+    with pytest.raises(LogError, match="another run"):
+        measured_read_delay(log, timing, reads + 50.0, writes + 50.0)
+    thesis = log_timing(log, schedule_for("thesis", 0.1))  # its loop needs a longer period
+    with pytest.raises(ValueError, match="runtime's schedule"):
+        measured_read_delay(log, thesis, reads, writes)
 
 
 def test_bad_logs_say_what_is_wrong(good_log: Path, tmp_path: Path) -> None:
@@ -433,6 +463,41 @@ def test_a_fit_that_stalls_at_its_optimum_has_converged() -> None:
     # Refused from the start, where the model still predicts most of the cost: a failure.
     with pytest.raises(FitError, match="no step lowers"):
         levenberg_marquardt(_RefusingBowl(refuse_from=1), SysidConfig(), lambda s: None)
+
+
+class _RippledBowl(_RefusingBowl):
+    """The bowl, its optimum near the start, plus a ripple far finer than the Jacobian's step.
+
+    Each residual gains ``ripple * NOISE * sin(2 pi (a + b) / 0.003 + i)`` (``i`` the servo): a
+    cost as rough as a walking log's replay, where a nudge far below the finite-difference step
+    changes it by percents.
+    """
+
+    def __init__(self, ripple: float) -> None:
+        super().__init__(refuse_from=1)
+        self.truth = np.array([0.02, -0.01])
+        self.ripple = ripple
+
+    def evaluate(self, zs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (C, 1, 24) [rad] with the ripple, and zero delay slopes."""
+        r, slope = super().evaluate(zs)
+        phase = 2 * math.pi * zs.sum(axis=1)[:, None, None] / 0.003 + np.arange(spec.NUM_JOINTS)
+        return r + self.ripple * NOISE * np.sin(phase), slope
+
+
+def test_a_stall_inside_the_costs_roughness_has_converged() -> None:
+    # Refused from the start, a fifth to a third of the cost predicted: above the 95 % region
+    # (a sixth), so on a smooth cost, or one rippled by a third of a reading's noise, a failure.
+    # Rippled by a whole reading's noise, the cost leaves its quadratic model at the Jacobian's
+    # step by more than the model predicts to gain: the replay cannot resolve the rest, so the
+    # fit has converged (the suite's 5 s walk stalled so at -8.3e-3 of its cost, roughness
+    # 3.4e-2, in 1 of 4 runs beside the suite).
+    for ripple in (0.0, 0.3):
+        with pytest.raises(FitError, match="roughness"):
+            levenberg_marquardt(_RippledBowl(ripple), SysidConfig(), lambda s: None)
+    said: list[str] = []
+    z, iterations, _ = levenberg_marquardt(_RippledBowl(1.0), SysidConfig(), said.append)
+    assert "converged" in said[-1] and iterations == 0 and np.all(z == 0.0)
 
 
 def test_the_runtime_and_the_sysid_cli_import_no_simulator() -> None:

@@ -13,13 +13,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import serial
 
 from deploy import protocol as p
 from deploy.bus import Bus, ChecksumError, NoReply, ServoError
 from deploy.feedback import decode_feedback
-from deploy.schedule import FEEDBACK_LENGTH, FEEDBACK_SPAN
+from deploy.schedule import FEEDBACK_LENGTH, FEEDBACK_SPAN, runtime_schedule
 from deploy.virtual_bus import (
     FaultConfig,
     KinematicBackend,
@@ -27,11 +28,14 @@ from deploy.virtual_bus import (
     ServoBackend,
     VirtualBus,
     VirtualServo,
+    load_timing_record,
 )
 from hantr_rl import spec
 
 pytestmark = pytest.mark.realtime  # on the wall clock: see conftest
 REPO = Path(__file__).resolve().parents[1]
+TIMING_TOLERANCE = 1e-9
+"""[s]: the timing record's instants against the wire model's sums, rounding only."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -463,3 +467,40 @@ def test_bulk_read_samples_each_servo_at_its_own_turn() -> None:
             # Each reading rounds to a tick, and the first sample's own instant is unknown.
             assert max(abs(a - b) for a, b in zip(seen, expected, strict=True)) <= 1.0 + 1e-9
             assert seen[-1] >= 0.9 * expected[-1]  # 23 replies of 0.08 ms: 7 ticks
+
+
+def test_the_timing_record_is_when_each_servo_sampled_and_took_its_goal(tmp_path: Path) -> None:
+    """The truth of a fitted read delay: each servo's sample where deploy.schedule places it.
+
+    A BULK_READ of the runtime's feedback span arriving at ``now``: servo k samples the added
+    read latency, the instruction's wire time and its turn later, the schedule's offsets
+    (``runtime_schedule``); a SYNC_WRITE of goals takes effect at its last byte. Reads and
+    writes of other registers are not recorded. Driven without the pty, at chosen instants.
+    """
+    latency = 0.003
+    vbus = VirtualBus(record_timing=True, read_latency=latency, usb_latency=0.0)
+    for i in spec.SERVO_IDS:
+        vbus.poke(i, p.RETURN_DELAY_TIME, 0)  # as hantr-deploy programs it
+    now = time.monotonic() + 1.0
+    span = [(i, FEEDBACK_SPAN[0], FEEDBACK_LENGTH) for i in spec.SERVO_IDS]
+    vbus.receive(p.bulk_read_packet(span), now)
+    vbus.receive(p.bulk_read_packet([(0, p.MODEL_NUMBER.address, 2)]), now + 0.01)
+    goals = {i: p.GOAL_POSITION.encode(512) for i in spec.SERVO_IDS}
+    vbus.receive(p.sync_write_packet(p.GOAL_POSITION.address, goals), now + 0.02)
+    vbus.receive(p.sync_write_packet(p.MOVING_SPEED.address, goals), now + 0.03)
+
+    wire = p.WireTiming(vbus.baud, 0.0, 0.0)
+    sched = runtime_schedule(timing=wire, length=FEEDBACK_LENGTH)
+    cmd = wire.wire_time(p.packet_size(1 + 3 * spec.NUM_JOINTS))
+    (reads,) = vbus.timing.reads
+    expected = now + latency + cmd + sched.read - sched.read.min()
+    assert np.max(np.abs(reads - expected)) <= TIMING_TOLERANCE
+    sync = wire.sync_write_time(spec.NUM_JOINTS, p.GOAL_POSITION.size)
+    assert vbus.timing.writes == pytest.approx([now + 0.02 + sync], abs=TIMING_TOLERANCE)
+
+    # Saved whole (atomically), loaded as arrays; off by default.
+    vbus.timing.save(tmp_path / "timing.npz")
+    got_reads, got_writes = load_timing_record(tmp_path / "timing.npz")
+    assert got_reads.shape == (1, spec.NUM_JOINTS) and np.array_equal(got_reads[0], reads)
+    assert np.array_equal(got_writes, vbus.timing.writes)
+    assert VirtualBus().timing is None
