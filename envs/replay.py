@@ -44,7 +44,7 @@ import numpy as np
 from deploy.runlog import LogError, RunLog
 from deploy.schedule import BusSchedule, runtime_schedule, thesis_schedule
 from envs import hantr_model
-from envs.servo import ServoParams, servo_torque
+from envs.servo import ServoParams, servo_torque, torque_across_write
 from hantr_rl import spec
 
 MAX_READ_DELAY: Final = 0.015
@@ -260,19 +260,53 @@ class Replayed:
     segment_of: np.ndarray
 
 
+@dataclass(frozen=True)
+class StepGoals:
+    """The goals over each physics step of a replay, as the servo law takes them.
+
+    ``before`` acts for ``share`` of the step, ``after`` for the rest
+    (:func:`envs.servo.torque_across_write`).
+
+    Attributes:
+        before: goal at each step's start (steps, S, 24) [rad].
+        after: goal at its end (steps, S, 24) [rad].
+        share: share of the step before the write inside it, 1 where none (steps, S, 24) [-].
+        splits: the steps with a write inside (steps,) bool.
+    """
+
+    before: np.ndarray
+    after: np.ndarray
+    share: np.ndarray
+    splits: np.ndarray
+
+
 def _goals_in_force(
     log: RunLog, timing: LogTiming, rows: np.ndarray, grid: np.ndarray, dt: float
-) -> np.ndarray:
-    """The goal acting at each physics step of ``grid`` (steps,) [s]: (steps, 24) [rad].
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The goals over each physics step starting at ``grid`` (steps,) [s].
 
-    ``rows[0]``'s goal acts before the first write; each of ``rows[1:]`` from the physics step
-    nearest its write, as :func:`deploy.schedule.sim_timing` rounds; after the last, the last.
+    ``rows[0]``'s goal acts before the first write; each of ``rows[1:]`` from its write's
+    instant, inside the step it falls in (a second write in one step would be lost: writes are
+    a control period apart); after the last, the last. Returns ``(before, after, share)``, each
+    (steps, 24), as :class:`StepGoals`.
     """
-    out = np.empty((grid.size, spec.NUM_JOINTS))
+    before = np.empty((grid.size, spec.NUM_JOINTS))
+    after, share = np.empty_like(before), np.ones_like(before)
     for i in spec.SERVO_IDS:
-        written = np.searchsorted(timing.write[rows[1:], i], grid + 0.5 * dt, "right")
-        out[:, i] = log.goal[rows[written], i]
-    return out
+        written = timing.write[rows[1:], i]
+        k0 = np.searchsorted(written, grid, "right")  # writes at or before the step's start
+        k1 = np.searchsorted(written, grid + dt, "left")  # ... before its end
+        before[:, i] = log.goal[rows[k0], i]
+        after[:, i] = log.goal[rows[k1], i]
+        inside = k1 > k0
+        share[inside, i] = (written[k1[inside] - 1] - grid[inside]) / dt
+    return before, after, share
+
+
+def _step_goals(parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> StepGoals:
+    """One :class:`StepGoals` of each simulation's :func:`_goals_in_force`."""
+    before, after, share = (np.stack(a, axis=1) for a in zip(*parts, strict=True))
+    return StepGoals(before, after, share, np.any(share < 1.0, axis=(1, 2)))
 
 
 def _stacked(candidates: Sequence[Candidate]) -> ServoParams:
@@ -345,17 +379,16 @@ class StandReplay:
         self._start = np.array(starts)
         self._q0, self._qd0 = np.array(q0), np.array(qd0)
         grid = self._start[:, None] + dt * np.arange(self.steps)[None, :]  # (S, steps) [s]
-        goals = np.empty((self.steps, len(segs), spec.NUM_JOINTS))
-        sample, logged, owner = [], [], []
+        goals, sample, logged, owner = [], [], [], []
         for j, s in enumerate(segs):
             log, tm = logs[s.log], timings[s.log]
             rows = np.arange(s.first - 1, s.last + 1)  # the goal in force at the start, then on
-            goals[:, j] = _goals_in_force(log, tm, rows, grid[j], dt)
+            goals.append(_goals_in_force(log, tm, rows, grid[j], dt))
             cmp = s.compared
             sample.append(tm.sample[cmp] - self._start[j])
             logged.append(log.present[cmp])
             owner.append(np.full(len(log.t[cmp]), j))
-        self._goals = goals
+        self._goals = _step_goals(goals)
         self._sample = np.concatenate(sample)  # (M, 24) [s] from the segment's start
         self._owner = np.concatenate(owner)  # (M,)
         self._sim = self._owner  # each segment is its own simulation
@@ -399,10 +432,14 @@ class StandReplay:
         out = np.empty((self.steps, c, s, spec.NUM_JOINTS))
         qadr, act = np.asarray(idx.qpos_adr), np.asarray(idx.actuator_id)
         out[0] = qpos[:, qadr].reshape(c, s, -1)
+        g = self._goals
         for n in range(self.steps - 1):
             q = qpos[:, qadr].reshape(c, s, -1)
             qd = qvel[:, dofs].reshape(c, s, -1)
-            tau = servo_torque(self._goals[n][None], q, qd, params)
+            if g.splits[n]:  # a write inside the step: its impulse as the write splits it
+                tau = torque_across_write(g.before[n], g.after[n], g.share[n], q, qd, params)
+            else:
+                tau = servo_torque(g.before[n][None], q, qd, params)
             ctrl[:, act] = tau.reshape(c * s, -1)
             batch.step()
             out[n + 1] = qpos[:, qadr].reshape(c, s, -1)
@@ -470,13 +507,13 @@ class GroundReplay(StandReplay):
         ]
         self.steps = int(np.ceil(max(spans) / dt)) + 1
         grid = self._start[:, None] + dt * np.arange(self.steps)[None, :]  # (L, steps) [s]
-        goals = np.empty((self.steps, len(sims), spec.NUM_JOINTS))
+        goals = []
         for n, j in enumerate(sims):
             log, tm = logs[j], timings[j]
             # Before the first write the robot holds the first goal (the pose it sits in).
             rows = np.concatenate([[0], np.arange(last[j] + 1)])
-            goals[:, n] = _goals_in_force(log, tm, rows, grid[n], dt)
-        self._goals = goals
+            goals.append(_goals_in_force(log, tm, rows, grid[n], dt))
+        self._goals = _step_goals(goals)
         sim_of = {j: n for n, j in enumerate(sims)}
         sample, logged, owner, sim = [], [], [], []
         for k, s in enumerate(segs):

@@ -179,6 +179,31 @@ def servo_torque(
     return xp.clip(tau, -stall, stall)
 
 
+def torque_across_write(
+    before: ArrayLike,
+    after: ArrayLike,
+    share: ArrayLike,
+    q: ArrayLike,
+    qd: ArrayLike,
+    params: ServoParams = DEFAULT_SERVO,
+) -> np.ndarray:
+    """Mean torque over a physics step in which the goal changes (numpy) [N m].
+
+    A goal written ``share`` of the way into a step (``before`` acting until then, ``after``
+    from then on) [rad, rad, -]: the torque held over the step is the share-weighted mean of
+    the two, the step's impulse as the write splits it; ``share`` 1 is ``before`` throughout.
+    Without it a goal acts from a whole physics step, which moves every goal by up to one step
+    (2 ms), by the same amount for a stretch of a log (its cycles keep their phase to the
+    step grid), and a fitted read delay absorbs it (docs/sysid.md). The virtual robot and the
+    servo identification's replay both hold goals so.
+    """
+    share = np.asarray(share)
+    tau = servo_torque(before, q, qd, params)
+    if np.all(share >= 1.0):
+        return tau
+    return share * tau + (1.0 - share) * servo_torque(after, q, qd, params)
+
+
 # --------------------------------------------------------------------------------------------
 # A calibration: the servo law and the joints fitted to a robot's logs, as a JSON file
 # --------------------------------------------------------------------------------------------

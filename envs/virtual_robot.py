@@ -52,6 +52,7 @@ from envs.servo import (
     ServoParams,
     read_calibration,
     servo_torque,
+    torque_across_write,
 )
 from hantr_rl import spec
 
@@ -102,6 +103,10 @@ class MujocoBackend(vb.ServoBackend):
         q = self.data.qpos[self.idx.qpos_adr].copy()
         self._target = q.copy()  # the goal written on the bus [rad]
         self._goal = q.copy()  # the servo's internal goal, slewed at the moving speed [rad]
+        # A goal written inside the physics step not yet integrated: the goal before it, and
+        # the share of that step it still acts for (1: no write inside).
+        self._before = q.copy()
+        self._share = np.ones(spec.NUM_JOINTS)
         self._speed = np.full(spec.NUM_JOINTS, math.inf)  # Moving Speed 0: no speed control
         self._torque_on = np.zeros(spec.NUM_JOINTS, dtype=bool)
         self._tau = np.zeros(spec.NUM_JOINTS)
@@ -138,11 +143,16 @@ class MujocoBackend(vb.ServoBackend):
         m, d, idx = self.model, self.data, self.idx
         reach = self._speed * self.timestep
         stall = self.servo.stall_torque * self.servo.voltage_scale
-        for _ in range(n):
+        for k in range(n):
             self._goal += np.clip(self._target - self._goal, -reach, reach)
             q = d.qpos[idx.qpos_adr]
             qd = d.qvel[idx.dof_adr]
-            tau = servo_torque(self._goal, q, qd, self.servo)
+            if k == 0:  # the step a goal may have been written inside: split as the write did
+                before = np.where(self._share < 1.0, self._before, self._goal)
+                tau = torque_across_write(before, self._goal, self._share, q, qd, self.servo)
+                self._share[:] = 1.0
+            else:
+                tau = servo_torque(self._goal, q, qd, self.servo)
             self._tau = np.where(self._torque_on, tau, 0.0)
             d.ctrl[idx.actuator_id] = self._tau
             mujoco.mj_step(m, d)
@@ -163,7 +173,15 @@ class MujocoBackend(vb.ServoBackend):
         new goal at once, as in the simulator (:mod:`envs.servo`); slewing it at the no-load
         speed made the regulating errors of a leg swinging at 3.9 rad/s 9 to 13 % larger than
         the simulator's (``tests/test_sim_vs_runtime.py``).
+
+        It acts from the write's instant: the physics step it falls in holds the old goal for
+        the share of the step before it (:func:`envs.servo.torque_across_write`). Acting from
+        that step's start made every goal act up to a step (2 ms) early, by the same amount for
+        stretches of a run, which the servo identification read as read delay (docs/sysid.md).
         """
+        if self._share[index] >= 1.0:  # the first write inside the step not yet integrated
+            self._before[index] = self._goal[index]
+            self._share[index] = self._carry / self.timestep
         self._target[index] = position
         self._speed[index] = speed if speed < spec.AX12_NO_LOAD_SPEED else math.inf
 

@@ -7,12 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.servo import DEFAULT_SERVO, ServoParams, servo_torque
+from envs.servo import DEFAULT_SERVO, ServoParams, servo_torque, torque_across_write
 from hantr_rl import spec
 
 STALL = spec.AX12_STALL_TORQUE
 TICK = spec.AX12_RAD_PER_TICK
 FLOAT32_ATOL = 1e-5  # jax computes in float32 by default; torques are O(1) N m
+ROUNDING_ATOL = 1e-15  # [N m]: one float64 mean of two torques against the same sum
 BARE = ServoParams(voltage=spec.AX12_VOLTAGE_MAX, punch=0.0)
 """The law's shape alone: at the datasheet's 12 V, without punch."""
 
@@ -159,3 +160,14 @@ def test_numpy_and_jax_agree_and_jax_transforms() -> None:
 def test_bad_parameters_raise(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
         ServoParams(**{field: value})
+
+
+def test_a_write_inside_a_step_splits_its_impulse() -> None:
+    """The torque over a step a goal is written in: each goal's for its share of the step."""
+    q, qd = np.zeros(4), np.zeros(4)
+    before, after = np.full(4, 0.05), np.full(4, -0.2)
+    share = np.array([1.0, 0.0, 0.25, 0.5])
+    got = torque_across_write(before, after, share, q, qd)
+    old, new = servo_torque(before, q, qd), servo_torque(after, q, qd)
+    assert got == pytest.approx(share * old + (1.0 - share) * new, abs=ROUNDING_ATOL)
+    assert got[0] == old[0] and got[1] == new[1]  # no write inside, and a write at its start

@@ -456,3 +456,34 @@ def test_a_reading_between_physics_steps_is_the_angle_at_that_instant() -> None:
     read = np.array([robots[0].present(i).position for i in range(spec.NUM_JOINTS)])
     assert np.count_nonzero(np.abs(q5 - midway) > 1e-4) >= spec.NUM_JOINTS // 2
     assert np.linalg.norm(read - midway) <= CARRY_GAIN * np.linalg.norm(q5 - midway)
+
+
+def test_the_virtual_robot_starts_a_goal_at_its_write_inside_a_step() -> None:
+    """A goal written 0.5 ms into a 2 ms physics step holds the old goal for its first quarter.
+
+    Against the same step taken by hand with :func:`envs.servo.torque_across_write`: the
+    virtual robot's bookkeeping of the wall time not yet integrated, bit for bit.
+    """
+    import mujoco
+
+    from envs.servo import torque_across_write
+
+    robot = MujocoBackend(initial="home", stand=True)
+    twin = MujocoBackend(initial="home", stand=True)
+    for i in range(spec.NUM_JOINTS):
+        robot.set_torque_enable(i, True)
+        twin.set_torque_enable(i, True)
+    dt = robot.timestep
+    old = robot.data.qpos[robot.idx.qpos_adr].copy()
+    new = old + 0.1
+    robot.step(0.25 * dt)  # under a step: nothing integrated yet, a quarter carried
+    for i in range(spec.NUM_JOINTS):
+        robot.set_goal(i, float(new[i]), math.inf)
+    robot.step(0.75 * dt)  # the rest of the step
+
+    d, idx = twin.data, twin.idx
+    q, qd = d.qpos[idx.qpos_adr], d.qvel[idx.dof_adr]
+    d.ctrl[idx.actuator_id] = torque_across_write(old, new, 0.25, q, qd, twin.servo)
+    mujoco.mj_step(twin.model, d)
+    assert np.array_equal(robot.data.qpos, twin.data.qpos)
+    assert robot.sim_time == pytest.approx(dt)

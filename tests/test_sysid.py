@@ -22,10 +22,11 @@ import pytest
 from deploy.bus import Bus
 from deploy.controllers import TripodGaitController
 from deploy.csvlog import CsvLog
-from deploy.runlog import LogError, check_motion, read_log
+from deploy.runlog import LogError, RunLog, check_motion, read_log
 from deploy.runtime import Runtime, RuntimeConfig
 from deploy.sysid import LIMIT_MARGIN, SysidController, SysidProfile
-from envs.replay import log_timing, measured_read_delay, schedule_for
+from deploy.virtual_bus import TimingRecord
+from envs.replay import _goals_in_force, log_timing, measured_read_delay, schedule_for
 from envs.servo import ServoCalibration, ServoParams, read_calibration
 from envs.sysid import (
     NOISE,
@@ -67,6 +68,11 @@ time in one process, and on a machine loaded by three other jobs its jitter gave
 (2026-12-15), so the test asks for a clear improvement, not the target."""
 TIMING_TOLERANCE: Final = 1e-12
 """[s]: a measured read delay against the synthetic record's own sums, rounding only."""
+READ_DELAY_TOLERANCE: Final = 1.5e-3
+"""[s] between the truth tests' fitted read delay and the one their robot measured: 0.2 to
+1.1 ms off in 6 runs (2026-12-24, quiet and beside two busy processes), the walk's the most:
+its short fit holds the damping at the datasheet's, 30 % under the truth, and the two trade.
+benchmarks/bench_sysid.py fits every parameter on 60 s logs: within 0.25 ms."""
 WALK: Final = (0.15, 0.0, 0.0)
 """The tripod gait's command in the walking log [m/s, m/s, rad/s]."""
 WALK_SECONDS: Final = 5.0
@@ -159,6 +165,24 @@ def test_the_measured_read_delay_is_the_records_samples_less_its_writes(good_log
     thesis = log_timing(log, schedule_for("thesis", 0.1))  # its loop needs a longer period
     with pytest.raises(ValueError, match="runtime's schedule"):
         measured_read_delay(log, thesis, reads, writes)
+
+
+def test_a_replay_starts_each_goal_at_its_write_inside_the_step(good_log: Path) -> None:
+    """Goals over a replay's physics steps: the step a write falls in is split at it."""
+    log = read_log(good_log)
+    timing = log_timing(log, schedule_for("runtime", log.period))  # writes at t + 6 ms
+    dt = 0.002
+    grid = log.t[0] + 0.0005 + dt * np.arange(30)  # a grid 0.5 ms off the log's instants
+    rows = np.arange(log.rows)
+    before, after, share = _goals_in_force(log, timing, rows, grid, dt)
+    # rows[0]'s goal acts from the start; row 1's write at t0 + 26 ms falls 0.75 of the way
+    # into the step from t0 + 24.5 ms.
+    k = 12
+    assert share[k] == pytest.approx(np.full(spec.NUM_JOINTS, 0.75), abs=TIMING_TOLERANCE / dt)
+    assert np.array_equal(before[k], log.goal[0]) and np.array_equal(after[k], log.goal[1])
+    assert np.array_equal(before[k + 1], log.goal[1]) and np.all(share[k + 1] == 1.0)
+    assert np.array_equal(before[k - 1], after[k - 1]) and np.all(share[k - 1] == 1.0)
+    assert np.count_nonzero(np.any(share < 1.0, axis=1)) == 2  # rows 1 and 2 in 60 ms
 
 
 def test_bad_logs_say_what_is_wrong(good_log: Path, tmp_path: Path) -> None:
@@ -288,21 +312,26 @@ SHORT_FIT: Final = SysidConfig(
 """The truth tests' fit of their short logs: the parameters a few seconds pin best."""
 
 
-def _assert_recovers_the_truth(fit: Fit) -> None:
+def _assert_recovers_the_truth(fit: Fit, log: RunLog, record: TimingRecord) -> None:
     assert fit.values["compliance_slope"] == pytest.approx(48.0, rel=PARAM_TOLERANCE)
     assert fit.values["voltage"] == pytest.approx(10.5, rel=PARAM_TOLERANCE)
-    # The read latency is not asserted here: in one process the bus thread shares the GIL with
-    # the runtime, and on a loaded machine its sample instants drift by milliseconds
-    # (benchmarks/bench_sysid.py measures it with the robot in its own process).
+    # The read delay against the one the robot measured: in one process the bus thread shares
+    # the GIL with the runtime, so its samples drift from the 4 ms added by the host's load,
+    # which the record sees.
+    timing = log_timing(log, schedule_for("runtime", log.period))
+    truth = measured_read_delay(log, timing, np.array(record.reads), np.array(record.writes))
+    assert fit.values["read_delay"] == pytest.approx(truth.delay, abs=READ_DELAY_TOLERANCE)
     held = fit.rms["heldout"]
     assert held["fitted"] <= HELDOUT_RATIO * held["nominal"]
 
 
-def _record(tmp_path: Path, hidden: bool) -> Path:
+def _record(tmp_path: Path, hidden: bool) -> tuple[Path, TimingRecord]:
     servo, latency = {}, 0.0
     if hidden:
         servo, latency = calibrated_servos(dataclasses.replace(TRUTH, read_delay=TRUTH_LATENCY))
-    robot = VirtualRobot(MujocoBackend(initial="home", stand=True, **servo), read_latency=latency)
+    robot = VirtualRobot(
+        MujocoBackend(initial="home", stand=True, **servo), read_latency=latency, record_timing=True
+    )
     path = tmp_path / "sysid.csv"
     ctl = SysidController(SHORT)
     with robot, Bus.open(robot.bus.path) as bus:
@@ -313,15 +342,16 @@ def _record(tmp_path: Path, hidden: bool) -> Path:
         rt.request_stop()  # torque off without the sit ramp
         rt.shutdown()
         rt.log.close()
-    return path
+    return path, robot.bus.timing
 
 
 @pytest.mark.realtime
 def test_the_fit_recovers_the_hidden_servo_of_the_virtual_robot(tmp_path: Path) -> None:
-    log = read_log(_record(tmp_path, hidden=True))
+    path, record = _record(tmp_path, hidden=True)
+    log = read_log(path)
     config = SHORT_FIT
     fit = identify([log], config, progress=lambda s: None)
-    _assert_recovers_the_truth(fit)
+    _assert_recovers_the_truth(fit, log, record)
 
     # The CLI: a converged fit writes the JSON and the plot; one that does not writes nothing.
     out = tmp_path / "servo.json"
@@ -333,9 +363,11 @@ def test_the_fit_recovers_the_hidden_servo_of_the_virtual_robot(tmp_path: Path) 
     assert read_calibration(out).servo.compliance_slope == fit.values["compliance_slope"]
 
 
-def _record_walk(tmp_path: Path) -> Path:
+def _record_walk(tmp_path: Path) -> tuple[Path, TimingRecord]:
     servo, latency = calibrated_servos(dataclasses.replace(TRUTH, read_delay=TRUTH_LATENCY))
-    robot = VirtualRobot(MujocoBackend(initial="sit", **servo), read_latency=latency)
+    robot = VirtualRobot(
+        MujocoBackend(initial="sit", **servo), read_latency=latency, record_timing=True
+    )
     path = tmp_path / "walk.csv"
     cfg = RuntimeConfig(home_ramp_time=1.0, sit_ramp_time=0.5, command=WALK)
     with robot, Bus.open(robot.bus.path) as bus:
@@ -344,14 +376,15 @@ def _record_walk(tmp_path: Path) -> Path:
         rt.loop(WALK_SECONDS)
         rt.shutdown()
         rt.log.close()
-    return path
+    return path, robot.bus.timing
 
 
 @pytest.mark.realtime
 def test_a_walking_log_fits_with_the_torso_free_on_the_floor(tmp_path: Path) -> None:
-    log = read_log(_record_walk(tmp_path))
+    path, record = _record_walk(tmp_path)
+    log = read_log(path)
     config = dataclasses.replace(SHORT_FIT, ground=True)
-    _assert_recovers_the_truth(identify([log], config, progress=lambda s: None))
+    _assert_recovers_the_truth(identify([log], config, progress=lambda s: None), log, record)
 
     # A walking log is replayed from sitting; one cut after the start is refused with why.
     cut = dataclasses.replace(
