@@ -37,9 +37,9 @@ import numpy as np
 from deploy.priority import CONTROL_NICENESS
 from deploy.runlog import RunLog, read_log
 from deploy.virtual_bus import load_timing_record
-from envs.replay import log_timing, measured_read_delay, schedule_for
+from envs.replay import measured_read_delay
 from envs.servo import CALIBRATION_FORMAT, CALIBRATION_VERSION, ServoCalibration, ServoParams
-from envs.sysid import FitError, SysidConfig, identify
+from envs.sysid import FitError, SysidConfig, identify, log_timings
 
 TRUTH = ServoCalibration(
     servo=ServoParams(compliance_slope=48.0, voltage=10.5),
@@ -171,8 +171,7 @@ def record(directory: Path, seconds: float, hidden: bool, ground: bool = False) 
 def true_delay(log: RunLog, config: SysidConfig) -> tuple[float, float]:
     """The read delay and jitter [s] the robot measured for ``log`` (its ``timing.npz``)."""
     reads, writes = load_timing_record(Path(log.path).parent / "timing.npz")
-    schedule = schedule_for(config.bus_schedule, log.period, bulk_read=config.bulk_read)
-    timing = log_timing(log, schedule)
+    _, (timing,) = log_timings([log], config)
     got = measured_read_delay(log, timing, reads, writes)
     return got.delay, got.jitter
 

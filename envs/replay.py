@@ -44,7 +44,7 @@ import numpy as np
 from deploy.runlog import LogError, RunLog
 from deploy.schedule import BusSchedule, runtime_schedule, thesis_schedule
 from envs import hantr_model
-from envs.servo import ServoParams, servo_torque, torque_across_write
+from envs.servo import ServoParams, torque_across_write
 from hantr_rl import spec
 
 MAX_READ_DELAY: Final = 0.015
@@ -271,13 +271,11 @@ class StepGoals:
         before: goal at each step's start (steps, S, 24) [rad].
         after: goal at its end (steps, S, 24) [rad].
         share: share of the step before the write inside it, 1 where none (steps, S, 24) [-].
-        splits: the steps with a write inside (steps,) bool.
     """
 
     before: np.ndarray
     after: np.ndarray
     share: np.ndarray
-    splits: np.ndarray
 
 
 def _goals_in_force(
@@ -306,7 +304,7 @@ def _goals_in_force(
 def _step_goals(parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> StepGoals:
     """One :class:`StepGoals` of each simulation's :func:`_goals_in_force`."""
     before, after, share = (np.stack(a, axis=1) for a in zip(*parts, strict=True))
-    return StepGoals(before, after, share, np.any(share < 1.0, axis=(1, 2)))
+    return StepGoals(before, after, share)
 
 
 def _stacked(candidates: Sequence[Candidate]) -> ServoParams:
@@ -436,10 +434,7 @@ class StandReplay:
         for n in range(self.steps - 1):
             q = qpos[:, qadr].reshape(c, s, -1)
             qd = qvel[:, dofs].reshape(c, s, -1)
-            if g.splits[n]:  # a write inside the step: its impulse as the write splits it
-                tau = torque_across_write(g.before[n], g.after[n], g.share[n], q, qd, params)
-            else:
-                tau = servo_torque(g.before[n][None], q, qd, params)
+            tau = torque_across_write(g.before[n], g.after[n], g.share[n], q, qd, params)
             ctrl[:, act] = tau.reshape(c * s, -1)
             batch.step()
             out[n + 1] = qpos[:, qadr].reshape(c, s, -1)

@@ -450,6 +450,16 @@ def read_jitter(r: np.ndarray, slope: np.ndarray) -> float:
     return float(math.sqrt(max(np.var(shift) - floor, 0.0)))
 
 
+def log_timings(logs: Sequence[RunLog], config: SysidConfig) -> tuple[BusSchedule, list[LogTiming]]:
+    """The schedule the fit replays ``logs`` under, and each log's timing on it.
+
+    The schedule at the logs' median period; each timing :func:`envs.replay.log_timing`'s.
+    """
+    period = float(np.median([log.period for log in logs]))
+    schedule = schedule_for(config.bus_schedule, period, bulk_read=config.bulk_read)
+    return schedule, [log_timing(log, schedule) for log in logs]
+
+
 def identify(
     logs: Sequence[RunLog],
     config: SysidConfig | None = None,
@@ -467,9 +477,7 @@ def identify(
     t_start = time.perf_counter()
     for log in logs:
         check_motion(log, min_span=MIN_SPAN, min_moving=MIN_MOVING)
-    period = float(np.median([log.period for log in logs]))
-    schedule = schedule_for(config.bus_schedule, period, bulk_read=config.bulk_read)
-    timings = [log_timing(log, schedule) for log in logs]
+    schedule, timings = log_timings(logs, config)
     skip = UNCOMPARED_ON_GROUND if config.ground else ()
     segments = plan_segments(
         logs, timings, seconds=config.segment_seconds, burn_in=config.burn_in, skip_phases=skip

@@ -36,6 +36,7 @@ from envs.sysid import (
     SysidConfig,
     identify,
     levenberg_marquardt,
+    log_timings,
 )
 from envs.sysid_report import report, write_json
 from envs.virtual_robot import MujocoBackend, VirtualRobot, calibrated_servos
@@ -312,13 +313,15 @@ SHORT_FIT: Final = SysidConfig(
 """The truth tests' fit of their short logs: the parameters a few seconds pin best."""
 
 
-def _assert_recovers_the_truth(fit: Fit, log: RunLog, record: TimingRecord) -> None:
+def _assert_recovers_the_truth(
+    fit: Fit, log: RunLog, record: TimingRecord, config: SysidConfig
+) -> None:
     assert fit.values["compliance_slope"] == pytest.approx(48.0, rel=PARAM_TOLERANCE)
     assert fit.values["voltage"] == pytest.approx(10.5, rel=PARAM_TOLERANCE)
     # The read delay against the one the robot measured: in one process the bus thread shares
     # the GIL with the runtime, so its samples drift from the 4 ms added by the host's load,
     # which the record sees.
-    timing = log_timing(log, schedule_for("runtime", log.period))
+    _, (timing,) = log_timings([log], config)
     truth = measured_read_delay(log, timing, np.array(record.reads), np.array(record.writes))
     assert fit.values["read_delay"] == pytest.approx(truth.delay, abs=READ_DELAY_TOLERANCE)
     held = fit.rms["heldout"]
@@ -351,7 +354,7 @@ def test_the_fit_recovers_the_hidden_servo_of_the_virtual_robot(tmp_path: Path) 
     log = read_log(path)
     config = SHORT_FIT
     fit = identify([log], config, progress=lambda s: None)
-    _assert_recovers_the_truth(fit, log, record)
+    _assert_recovers_the_truth(fit, log, record, config)
 
     # The CLI: a converged fit writes the JSON and the plot; one that does not writes nothing.
     out = tmp_path / "servo.json"
@@ -384,7 +387,8 @@ def test_a_walking_log_fits_with_the_torso_free_on_the_floor(tmp_path: Path) -> 
     path, record = _record_walk(tmp_path)
     log = read_log(path)
     config = dataclasses.replace(SHORT_FIT, ground=True)
-    _assert_recovers_the_truth(identify([log], config, progress=lambda s: None), log, record)
+    fit = identify([log], config, progress=lambda s: None)
+    _assert_recovers_the_truth(fit, log, record, config)
 
     # A walking log is replayed from sitting; one cut after the start is refused with why.
     cut = dataclasses.replace(
